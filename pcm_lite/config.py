@@ -1,0 +1,141 @@
+"""Dataclass configs with two presets: ``lite`` (trains on 2 CPU cores in minutes) and ``paper``.
+
+``paper`` uses the sizes of the paper's Section IV-B: d = 240, 384 polylines x 20 points, 6 ODE MLPs of
+hidden 200 (3 layers), a Perceiver encoder with 1 cross- and 2 self-attention layers, 8 decoder layers, dopri5,
+k = 0.5, lambda = 1. Where the paper is silent the choice is documented on the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass
+class FeatureConfig:
+    """How one agent-centric sample is cut out of a scenario (see :mod:`pcm_lite.features`)."""
+
+    history_steps: int = 21  #: T_H + 1 observed steps, including the anchor t_H
+    future_steps: int = 60  #: T predicted steps (6 s at 10 Hz)
+    max_agents: int = 16  #: A, target included (index 0); nearest neighbours at t_H first
+    max_polylines: int = 64  #: P, nearest polylines to the target at t_H
+    polyline_points: int = 10  #: L, points per polyline after resampling
+    polyline_max_length: float = 20.0  #: metres; longer polylines are split into pieces first
+    map_radius: float = 80.0  #: metres around the target within which polylines are considered
+    agent_radius: float = 60.0  #: metres around the target within which neighbours are considered
+    predict_types: tuple[str, ...] = ("VEHICLE",)  #: agent types that become prediction targets
+
+    def key(self) -> str:
+        """A short stable hash of this config, used to key the preprocessing cache."""
+        return config_hash(self)
+
+
+@dataclass
+class ModelConfig:
+    """The PCM network (see :mod:`pcm_lite.model`)."""
+
+    d: int = 64  #: embedding width (paper: 240)
+    num_modes: int = 6  #: m, prediction modes = number of ODE MLPs
+    num_heads: int = 4  #: attention heads
+    ff_mult: int = 2  #: feed-forward width = ff_mult * d
+    dropout: float = 0.0
+    num_latents: int = 32  #: Perceiver latent array length (the "spatial" size of C)
+    enc_cross_layers: int = 1  #: paper: 1 cross-attention layer
+    enc_self_layers: int = 2  #: paper: then 2 self-attention layers
+    dec_layers: int = 2  #: N causal attention layers (paper: 8)
+    ode_hidden: int = 64  #: hidden width of each dynamics MLP (paper: 200)
+    ode_layers: int = 3  #: layers of each dynamics MLP (paper: 3)
+    ode_method: str = "rk4"  #: torchdiffeq method: "dopri5", "rk4" or "euler"
+    ode_rtol: float = 1e-3  #: dopri5 relative tolerance
+    ode_atol: float = 1e-4  #: dopri5 absolute tolerance
+    ode_step: float = 0.1  #: fixed step (s) for rk4 / euler
+    ode_adjoint: bool = False  #: use torchdiffeq.odeint_adjoint for memory-light gradients
+    max_yaw_rate: float = 1.0  #: rad/s bound on the learned theta-dot (tanh-scaled)
+    max_accel: float = 6.0  #: m/s^2 bound on the learned v-dot (tanh-scaled)
+    k: float = 0.5  #: fraction of Z_M's dims that are domain-invariant (Z_M^+)
+    use_ode: bool = True  #: CausalODE queries; False -> learned queries (Wayformer-style)
+    use_disentangle: bool = True  #: intervention do(Z_M^-) + L_do; False -> neither
+    ode_residual: bool = True  #: decoder predicts a residual on top of the ODE rollout
+    lambda_do: float = 1.0  #: lambda, weight of L_do in Eq. (7)
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (see :mod:`pcm_lite.train`)."""
+
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 1e-3  #: OneCycleLR max learning rate
+    weight_decay: float = 1e-2  #: AdamW
+    grad_clip: float = 5.0  #: max gradient norm
+    seed: int = 0
+    num_workers: int = 0
+    val_fraction: float = 0.1  #: share of the training scenarios held out for validation
+
+
+@dataclass
+class Config:
+    """Everything one experiment needs."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    name: str = "lite"
+
+    def to_dict(self) -> dict:
+        """A plain (JSON-able) dict, stored inside checkpoints."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Config:
+        """Rebuild from :meth:`to_dict` output (unknown keys are an error, missing keys take defaults)."""
+        feats = dict(d.get("features", {}))
+        if "predict_types" in feats:
+            feats["predict_types"] = tuple(feats["predict_types"])
+        return cls(
+            features=FeatureConfig(**feats),
+            model=ModelConfig(**d.get("model", {})),
+            train=TrainConfig(**d.get("train", {})),
+            name=d.get("name", "custom"),
+        )
+
+    def replace(self, **model_overrides) -> Config:
+        """Return a copy with some ``ModelConfig`` fields changed (for ablations and sweeps)."""
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, **model_overrides))
+
+
+def lite() -> Config:
+    """The classroom preset: small enough to train on 2 CPU cores in minutes."""
+    return Config(name="lite")
+
+
+def paper() -> Config:
+    """The paper's sizes (Section IV-B)."""
+    return Config(
+        features=FeatureConfig(max_agents=32, max_polylines=384, polyline_points=20, map_radius=150.0),
+        model=ModelConfig(
+            d=240, num_heads=4, ff_mult=4, dropout=0.1, num_latents=192, dec_layers=8,
+            ode_hidden=200, ode_method="dopri5",
+        ),
+        train=TrainConfig(epochs=100, batch_size=128, lr=2e-4),
+        name="paper",
+    )
+
+
+PRESETS = {"lite": lite, "paper": paper}
+
+
+def get_config(name: str) -> Config:
+    """Return a fresh preset by name (``lite`` or ``paper``)."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown config preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def config_hash(obj) -> str:
+    """A 12-hex-digit hash of a dataclass's fields."""
+    blob = json.dumps(asdict(obj), sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]

@@ -1,0 +1,42 @@
+"""Small helpers shared by the package and the notebooks: seeding, threads, self-check assertions."""
+
+from __future__ import annotations
+
+import os
+import random
+
+import numpy as np
+import torch
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch so that a run on the CPU is repeatable."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    os.environ.setdefault("PYTHONHASHSEED", str(seed))
+
+
+def set_threads(n: int | None = None) -> int:
+    """Set torch's intra-op threads (default: ``$PCM_LITE_THREADS`` or 2, the course's laptop); return it."""
+    n = int(n or os.environ.get("PCM_LITE_THREADS", 2))
+    torch.set_num_threads(n)
+    return n
+
+
+def check_close(name: str, got, want, rtol: float = 1e-5, atol: float = 1e-6) -> None:
+    """Raise ``AssertionError`` with a helpful message unless ``got`` and ``want`` agree within tolerance.
+
+    In the spirit of nn-zero-to-hero's ``cmp``: reports shapes, the largest absolute difference and where it is.
+    """
+    g = torch.as_tensor(np.asarray(got) if not torch.is_tensor(got) else got).detach().double()
+    w = torch.as_tensor(np.asarray(want) if not torch.is_tensor(want) else want).detach().double()
+    if g.shape != w.shape:
+        raise AssertionError(f"{name}: shape {tuple(g.shape)} but expected {tuple(w.shape)}")
+    if not torch.allclose(g, w, rtol=rtol, atol=atol, equal_nan=False):
+        diff = (g - w).abs()
+        idx = tuple(int(i) for i in np.unravel_index(int(diff.argmax()), tuple(diff.shape))) if diff.ndim else ()
+        raise AssertionError(
+            f"{name}: max |got - want| = {float(diff.max()):.3g} at index {idx} "
+            f"(got {float(g[idx]):.6g}, want {float(w[idx]):.6g}; rtol={rtol}, atol={atol})"
+        )
