@@ -1,0 +1,37 @@
+"""``pcm-lite bench {data,latency,train,all}``: run benchmarks that print their numbers."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+from pcm_lite.bench import BENCHMARKS
+
+HELP = "benchmarks that print their numbers (latency, throughput, data speed)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the benchmark name and the options every benchmark understands."""
+    parser.add_argument("which", choices=[*BENCHMARKS, "all"], help="which benchmark to run")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2, the laptop)")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repetitions (benchmark's default)")
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions, for a smoke run")
+    parser.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the chosen benchmark(s); each prints a table and returns a dict of numbers."""
+    import json
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    names = list(BENCHMARKS) if args.which == "all" else [args.which]
+    results = {}
+    for name in names:
+        mod = importlib.import_module(BENCHMARKS[name][0])
+        results[name] = mod.run(args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2, default=float)
+    return 0
