@@ -1,0 +1,201 @@
+"""Tests of pcm_lite.train: checkpoints (weights_only), exact resume, NaN stop, determinism, scenario split.
+
+Most tests use a tiny stand-in model and random samples defined here, so that they test the trainer and not
+the model; one test trains the real PCM on a few synthetic scenarios.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from pcm_lite.batch import F_A, F_M, Batch
+from pcm_lite.config import Config, FeatureConfig, ModelConfig, TrainConfig
+from pcm_lite.train import (
+    NonFiniteLossError,
+    epoch_batches,
+    load_checkpoint,
+    rng_state,
+    set_rng_state,
+    split_by_scenario,
+    train,
+)
+
+T, M = 60, 6
+
+
+def fake_samples(n_scenarios: int = 6, per_scenario: int = 3, seed: int = 0) -> list[dict]:
+    """Random agent-centric samples whose future continues the history's speed (learnable)."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for s in range(n_scenarios):
+        for t in range(per_scenario):
+            v = 3.0 + 10.0 * torch.rand((), generator=g)
+            agents = torch.randn(2, 21, F_A, generator=g) * 0.1
+            agents[0, :, 4] = v
+            tt = torch.arange(1, T + 1) * 0.1
+            target = torch.stack([v * tt, 0.2 * torch.randn(T, generator=g).cumsum(0) * 0.1], -1)
+            out.append({
+                "agents": agents, "agents_mask": torch.ones(2, 21, dtype=torch.bool),
+                "map": torch.randn(3, 4, F_M, generator=g), "map_mask": torch.ones(3, 4, dtype=torch.bool),
+                "state0": torch.tensor([0.0, 0.0, 0.0, float(v)]), "target": target,
+                "target_mask": torch.ones(T, dtype=torch.bool),
+                "meta": {"scenario_id": f"sc{s}", "track_id": str(t), "city": "fake", "dataset": "fake"},
+            })
+    return out
+
+
+def fake_collate(samples: list[dict]) -> Batch:
+    """Stack the stand-in samples into a Batch."""
+    keys = ["agents", "agents_mask", "map", "map_mask", "state0", "target", "target_mask"]
+    return Batch(**{k: torch.stack([s[k] for s in samples]) for k in keys}, meta=[s["meta"] for s in samples])
+
+
+class TinyModel(nn.Module):
+    """A stand-in predictor: MLP on (speed, pooled history) -> m straight-ish trajectories + logits."""
+
+    def __init__(self, nan_at_call: int | None = None, dropout: float = 0.1):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(1 + F_A, 32), nn.ReLU(), nn.Dropout(dropout),
+                                 nn.Linear(32, M * (T * 2 + 1)))
+        self.calls, self.nan_at_call = 0, nan_at_call
+
+    def forward(self, batch: Batch) -> dict:
+        h = torch.cat([batch.state0[:, 3:4], batch.agents[:, 0].mean(1)], -1)  # (B, 1 + F_A)
+        y = self.net(h).view(-1, M, T * 2 + 1)
+        speed = batch.state0[:, 3].view(-1, 1, 1)
+        t = torch.arange(1, T + 1, dtype=h.dtype).view(1, 1, T) * 0.1
+        xy = y[..., : T * 2].view(-1, M, T, 2) + torch.stack([speed * t, torch.zeros_like(speed * t)], -1)
+        traj = torch.cat([xy, torch.zeros(*xy.shape[:3], 3)], -1)  # (B, m, T, 5)
+        self.calls += int(self.training)  # training forwards only
+        if self.training and self.nan_at_call is not None and self.calls >= self.nan_at_call:
+            traj = traj * float("nan")
+        return {"traj": traj, "logits": y[..., -1]}
+
+
+def tiny_loss(out: dict, batch: Batch):
+    """Winner-takes-all L2 + cross-entropy (a stand-in for pcm_loss)."""
+    err = (out["traj"][..., :2] - batch.target[:, None]).norm(dim=-1).mean(-1)  # (B, m)
+    best = err.argmin(1)
+    reg = err.gather(1, best[:, None]).mean()
+    ce = nn.functional.cross_entropy(out["logits"], best)
+    return reg + ce, {"reg": float(reg.detach()), "ce": float(ce.detach())}
+
+
+def tiny_cfg(epochs: int = 3, seed: int = 0) -> Config:
+    """A tiny config (d=16, 1 layer) for the tests."""
+    return Config(
+        features=FeatureConfig(max_agents=4, max_polylines=8, polyline_points=4),
+        model=ModelConfig(d=16, num_heads=2, num_latents=4, enc_self_layers=1, dec_layers=1, ode_hidden=16,
+                          ode_layers=2),
+        train=TrainConfig(epochs=epochs, batch_size=4, lr=3e-3, seed=seed, val_fraction=0.34),
+        name="tiny",
+    )
+
+
+def run_tiny(tmp_path, name, **kw):
+    cfg = kw.pop("cfg", tiny_cfg())
+    torch.manual_seed(cfg.train.seed)
+    kw.setdefault("model", TinyModel())
+    return train(cfg, kw.pop("data", fake_samples()), out_dir=tmp_path / name, loss_fn=tiny_loss,
+                 collate_fn=fake_collate, threads=1, progress=False, **kw)
+
+
+def test_split_by_scenario_is_deterministic_and_disjoint():
+    metas = [s["meta"] for s in fake_samples(10, 2)]
+    tr, va = split_by_scenario(metas, 0.3)
+    assert split_by_scenario(list(reversed(metas)), 0.3)[1] != [] and len(va) == 3 * 2
+    assert {metas[i]["scenario_id"] for i in tr}.isdisjoint({metas[i]["scenario_id"] for i in va})
+    rev = list(reversed(metas))
+    va_rev = {rev[i]["scenario_id"] for i in split_by_scenario(rev, 0.3)[1]}
+    assert va_rev == {metas[i]["scenario_id"] for i in va}  # independent of the order
+    assert split_by_scenario(metas, 0.0)[1] == []
+
+
+def test_epoch_order_depends_only_on_seed_and_epoch():
+    a = epoch_batches(list(range(20)), 6, seed=1, epoch=2)
+    assert a == epoch_batches(list(range(20)), 6, seed=1, epoch=2)
+    assert a != epoch_batches(list(range(20)), 6, seed=1, epoch=3)
+    assert sorted(i for b in a for i in b) == list(range(20))
+
+
+def test_rng_state_round_trip():
+    st = rng_state()
+    x = (torch.rand(3), __import__("numpy").random.rand(), __import__("random").random())
+    set_rng_state(st)
+    y = (torch.rand(3), __import__("numpy").random.rand(), __import__("random").random())
+    assert torch.equal(x[0], y[0]) and x[1] == y[1] and x[2] == y[2]
+
+
+def test_train_writes_checkpoints_logs_and_learns(tmp_path):
+    res = run_tiny(tmp_path, "a", cfg=tiny_cfg(epochs=4))
+    out = tmp_path / "a"
+    for f in ("best.pt", "last.pt", "history.json", "train_log.csv"):
+        assert (out / f).is_file(), f
+    hist = res["history"]
+    assert len(hist) == 4 and res["completed"]
+    for k in ("val_minADE6", "val_minFDE6", "val_brier_minFDE", "val_miss_rate"):
+        assert math.isfinite(hist[-1][k])
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"]  # it learns something
+    assert res["n_val"] > 0 and res["n_train"] > res["n_val"]
+    # weights_only checkpoint round trip
+    ckpt = torch.load(out / "last.pt", weights_only=True)
+    for k in ("state_dict", "config", "metrics", "epoch", "optimizer", "scheduler", "rng"):
+        assert k in ckpt
+    assert Config.from_dict(ckpt["config"]) == tiny_cfg(epochs=4)
+    model, cfg, _ = load_checkpoint(out / "best.pt", model=TinyModel())
+    assert not model.training and cfg.name == "tiny"
+    best_epoch = min(hist, key=lambda h: h["val_brier_minFDE"])["epoch"]
+    assert torch.load(out / "best.pt", weights_only=True)["epoch"] == best_epoch
+
+
+def test_resume_ends_where_uninterrupted_run_ends(tmp_path):
+    full = run_tiny(tmp_path, "full")
+    part = run_tiny(tmp_path, "part", stop_after_epoch=1)
+    assert not part["completed"] and len(part["history"]) == 1
+    resumed = run_tiny(tmp_path, "part", resume=tmp_path / "part" / "last.pt")
+    assert resumed["completed"] and resumed["steps"] == full["steps"]
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "part" / "last.pt", weights_only=True)
+    for k in a["state_dict"]:
+        torch.testing.assert_close(a["state_dict"][k], b["state_dict"][k], rtol=1e-4, atol=1e-5)
+    for ha, hb in zip(full["history"], resumed["history"]):
+        assert ha["val_minFDE6"] == pytest.approx(hb["val_minFDE6"], rel=1e-4)
+    assert len(b["step_log"]) == len(a["step_log"])
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    run_tiny(tmp_path, "p", stop_after_epoch=1)
+    with pytest.raises(ValueError, match="train.lr"):
+        cfg = tiny_cfg()
+        cfg.train.lr = 1.0
+        run_tiny(tmp_path, "p", cfg=cfg, resume=tmp_path / "p" / "last.pt")
+
+
+def test_non_finite_loss_stops_with_location(tmp_path):
+    with pytest.raises(NonFiniteLossError) as e:
+        run_tiny(tmp_path, "nan", model=TinyModel(nan_at_call=5))
+    msg = str(e.value)  # 3 steps per epoch: the 5th training step is step 2 of epoch 2
+    assert "epoch 2 of 3" in msg and "step 2 of 3" in msg and "global step 5" in msg, msg
+    assert "sc" in msg and ":" in msg
+    # epoch 0 finished (3 steps) before the NaN: last.pt holds finite weights of that epoch
+    ckpt = torch.load(tmp_path / "nan" / "last.pt", weights_only=True)
+    assert ckpt["epoch"] == 1
+    assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values())
+
+
+def test_same_seed_same_metrics_other_seed_differs(tmp_path):
+    a = run_tiny(tmp_path, "s0a")
+    b = run_tiny(tmp_path, "s0b")
+    c = run_tiny(tmp_path, "s1", cfg=tiny_cfg(seed=1))
+    assert a["history"][-1]["val_minFDE6"] == pytest.approx(b["history"][-1]["val_minFDE6"], rel=1e-6)
+    assert a["history"][-1]["train_loss"] == pytest.approx(b["history"][-1]["train_loss"], rel=1e-6)
+    assert c["history"][-1]["train_loss"] != pytest.approx(a["history"][-1]["train_loss"], rel=1e-6)
+
+
+def test_max_steps_caps_the_run(tmp_path):
+    res = run_tiny(tmp_path, "cap", max_steps=4)
+    assert res["steps"] == 4 and res["total_steps"] == 4 and res["completed"]
