@@ -158,6 +158,13 @@ class ModeDynamics(nn.Module):
         return theta_dot, v_dot
 
 
+class _Counter:
+    """A plain (non-Module) call counter, so that NeuralODE can read it without registering a submodule."""
+
+    def __init__(self):
+        self.calls = 0
+
+
 class _ModeField(nn.Module):
     """ds/dt = Phi_i(s) for one solve: the dynamics plus this call's context (a Module for the adjoint)."""
 
@@ -166,10 +173,10 @@ class _ModeField(nn.Module):
         self.dynamics = dynamics
         self.context = context
         self.batched = batched
-        self.calls = 0
+        self.counter = _Counter()
 
     def forward(self, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        self.calls += 1
+        self.counter.calls += 1
         theta_dot, v_dot = self.dynamics(s, self.context, batched=self.batched)
         return bicycle_field(s, theta_dot, v_dot)  # (B, m, 4)
 
@@ -205,12 +212,12 @@ class NeuralODE(nn.Module):
         t_grid = torch.arange(num_steps + 1, dtype=torch.float32) * dt  # (T + 1,) seconds since t_H
         self.register_buffer("t_grid", t_grid, persistent=False)
         self.nfe = 0
-        self._last_field: _ModeField | None = None
+        self._counter = _Counter()  # the last solve's counter (forward + adjoint backward evaluations)
 
     @property
     def nfe_backward(self) -> int:
         """Vector-field evaluations of the adjoint backward pass of the last forward (0 without adjoint)."""
-        return 0 if self._last_field is None else self._last_field.calls - self.nfe
+        return self._counter.calls - self.nfe
 
     def _solver_kwargs(self) -> dict:
         c = self.cfg
@@ -249,8 +256,8 @@ class NeuralODE(nn.Module):
             traj = odeint_adjoint(field, s_H, t, adjoint_params=params, **self._solver_kwargs())
         else:
             traj = odeint(field, s_H, t, **self._solver_kwargs())  # (T + 1, B, m, 4)
-        self.nfe = field.calls
-        self._last_field = field
+        self.nfe = field.counter.calls
+        self._counter = field.counter
         return traj[1:].permute(1, 2, 0, 3)  # (B, m, T, 4)
 
     def forward_loop(self, state0: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:

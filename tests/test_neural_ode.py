@@ -1,0 +1,198 @@
+"""Tests of the physics-guided neural ODE: shapes, batched == loop, solvers, bounds, gradients, context."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from pcm_lite.config import ModelConfig
+from pcm_lite.kinematics import bicycle_field
+from pcm_lite.neural_ode import NeuralODE
+
+torch.set_num_threads(1)
+
+
+def small_cfg(**kw) -> ModelConfig:
+    base = dict(num_modes=4, ode_hidden=16, ode_layers=3, ode_method="rk4", ode_step=0.1)
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+def state0(B=3, v=(0.0, 5.0, 12.0)):
+    s = torch.zeros(B, 4)
+    s[:, 3] = torch.tensor(v[:B])
+    return s
+
+
+def test_shape_grid_and_first_euler_step():
+    torch.manual_seed(0)
+    ode = NeuralODE(small_cfg(ode_method="euler"))
+    s0 = state0()
+    out = ode(s0)
+    assert out.shape == (3, 4, 60, 4)
+    assert ode.nfe == 60  # one evaluation per Euler step
+    # t = 0 is dropped: the first output is one step of 0.1 s after s(t_H)
+    s0m = s0[:, None].expand(-1, 4, -1)
+    yaw, acc = ode.dynamics(s0m)
+    assert torch.allclose(out[:, :, 0], s0m + 0.1 * bicycle_field(s0m, yaw, acc), atol=1e-6)
+    assert ode.t_grid[-1].item() == pytest.approx(6.0)
+    assert "t_grid" not in ode.state_dict()  # the grid is not saved in checkpoints
+
+
+def test_batched_modes_equal_the_per_mode_loop():
+    torch.manual_seed(1)
+    ode = NeuralODE(small_cfg(num_modes=6))
+    s = torch.randn(5, 6, 4) * torch.tensor([20.0, 20.0, 2.0, 8.0])
+    yb, ab = ode.dynamics(s, batched=True)
+    yl, al = ode.dynamics(s, batched=False)
+    assert torch.allclose(yb, yl, atol=1e-6) and torch.allclose(ab, al, atol=1e-6)
+    s0 = state0()
+    assert torch.allclose(ode(s0), ode.forward_loop(s0), atol=1e-5)
+    # each mode's MLP really is its own: changing mode 2's weights changes only mode 2
+    r0 = ode(s0).detach()
+    with torch.no_grad():
+        ode.dynamics.mlp.weights[0][2].mul_(3.0)
+    r1 = ode(s0).detach()
+    diff = (r1 - r0).abs().amax(dim=(0, 2, 3))  # (m,)
+    assert diff[2] > 1e-3 and torch.all(diff[[0, 1, 3, 4, 5]] < 1e-6)
+
+
+def test_solvers_agree_and_nfe_grows_with_tighter_tolerance():
+    torch.manual_seed(2)
+    ode = NeuralODE(small_cfg())
+    s0 = state0()
+    ref_cfg = dataclasses.replace(ode.cfg, ode_method="dopri5", ode_rtol=1e-7, ode_atol=1e-8)
+    results, nfes = {}, {}
+    for name, cfg in {
+        "euler": dataclasses.replace(ode.cfg, ode_method="euler"),
+        "rk4": ode.cfg,
+        "dopri5_loose": dataclasses.replace(ode.cfg, ode_method="dopri5", ode_rtol=1e-3, ode_atol=1e-4),
+        "dopri5_tight": ref_cfg,
+    }.items():
+        ode.cfg = cfg
+        with torch.no_grad():
+            results[name] = ode(s0)
+        nfes[name] = ode.nfe
+    ref = results["dopri5_tight"]
+    err = {k: float((v[..., :2] - ref[..., :2]).norm(dim=-1).max()) for k, v in results.items()}
+    assert err["rk4"] < 1e-3  # metres over 6 s
+    assert err["dopri5_loose"] < 0.1
+    assert err["euler"] < 3.0 and err["euler"] > err["rk4"]
+    assert nfes["euler"] == 60 and nfes["rk4"] == 240
+    assert nfes["dopri5_tight"] > nfes["dopri5_loose"] > 0
+
+
+def test_nfe_is_reset_every_forward():
+    ode = NeuralODE(small_cfg(ode_method="euler"))
+    ode(state0())
+    ode(state0())
+    assert ode.nfe == 60
+
+
+def test_initial_rollouts_are_diverse_across_modes():
+    torch.manual_seed(3)
+    ode = NeuralODE(ModelConfig())  # lite sizes
+    with torch.no_grad():
+        end = ode(state0(1, v=(10.0,)))[0, :, -1, :2]  # (m, 2)
+    d = torch.cdist(end, end)
+    off = d[~torch.eye(len(end), dtype=torch.bool)]
+    assert off.min() > 1.0, d  # every pair of modes ends more than 1 m apart
+    # and without the spread they collapse much closer together (the spread is what makes them differ)
+    torch.manual_seed(3)
+    flat = NeuralODE(ModelConfig(), init_spread=0.0)
+    with torch.no_grad():
+        end0 = flat(state0(1, v=(10.0,)))[0, :, -1, :2]
+    assert torch.cdist(end0, end0).max() < d.max()
+
+
+def test_outputs_bounded_under_adversarial_weights():
+    torch.manual_seed(4)
+    cfg = small_cfg(max_yaw_rate=1.0, max_accel=6.0)
+    ode = NeuralODE(cfg)
+    with torch.no_grad():
+        for p in ode.parameters():
+            p.mul_(1e6)
+    s0 = state0(3, v=(0.0, 5.0, 30.0))
+    with torch.no_grad():
+        out = ode(s0)
+    assert torch.isfinite(out).all()
+    yaw, acc = ode.dynamics(out.reshape(-1, cfg.num_modes, 4))
+    assert yaw.abs().max() <= 1.0 + 1e-6 and acc.abs().max() <= 6.0 + 1e-6
+    v = out[..., 3]
+    assert v.max() <= 30.0 + 6.0 * 6.0 + 1e-3  # |v_dot| <= max_accel for 6 s
+    assert v.min() > -0.05  # braking fades out as v -> 0: no reversing
+
+
+def test_full_braking_stops_without_reversing():
+    ode = NeuralODE(small_cfg(ode_method="rk4"))
+    with torch.no_grad():
+        ode.dynamics.mlp.weights[-1].zero_()
+        ode.dynamics.mlp.biases[-1][..., 1] = -50.0  # a -> -max_accel
+    with torch.no_grad():
+        v = ode(state0(1, v=(5.0,)))[..., 3]
+    assert v[..., -1].max() < 0.3  # stopped
+    assert v.min() >= -1e-4
+    x = ode(state0(1, v=(5.0,)))[..., 0].detach()
+    assert (x[..., 1:] - x[..., :-1]).min() > -1e-4  # never rolls backwards
+
+
+def test_gradients_reach_all_mode_mlps():
+    torch.manual_seed(5)
+    ode = NeuralODE(small_cfg(num_modes=6))
+    out = ode(state0())
+    out[..., :2].pow(2).mean().backward()
+    for W in ode.dynamics.mlp.weights:
+        per_mode = W.grad.abs().flatten(1).sum(-1)  # (m,)
+        assert per_mode.shape == (6,) and torch.all(per_mode > 0)
+
+
+def test_gradcheck_of_the_learned_vector_field_float64():
+    torch.manual_seed(6)
+    ode = NeuralODE(small_cfg(num_modes=2, ode_hidden=5)).double()
+    s = (torch.randn(2, 2, 4, dtype=torch.float64) * torch.tensor([5.0, 5.0, 1.0, 1.0]).double())
+    s[..., 3] = s[..., 3].abs() + 2.0  # away from the v = 0 kink of the braking gate
+    s.requires_grad_()
+
+    def field(s):
+        yaw, acc = ode.dynamics(s)
+        return bicycle_field(s, yaw, acc)
+
+    assert torch.autograd.gradcheck(field, (s,))
+
+
+def test_context_conditioning_and_adjoint_gradients():
+    torch.manual_seed(7)
+    cfg = small_cfg(num_modes=3, ode_hidden=8)
+    ode = NeuralODE(cfg, context_dim=2)
+    s0 = state0()
+    ctx = torch.randn(3, 2, requires_grad=True)
+    a = ode(s0, ctx)
+    b = ode(s0, ctx[:, None].expand(-1, 3, -1))  # (B, c) == (B, m, c) broadcast
+    assert torch.allclose(a, b)
+    assert not torch.allclose(a, ode(s0, ctx + 1.0))  # the context matters
+    with pytest.raises(ValueError, match="context"):
+        ode(s0)
+    with pytest.raises(ValueError, match="context"):
+        NeuralODE(cfg)(s0, ctx)
+    with pytest.raises(ValueError, match="state0"):
+        ode(torch.zeros(3, 5), ctx)
+    # odeint_adjoint gives the same gradients as backprop through the solver
+    loss = a[..., :2].pow(2).mean()
+    g_direct = torch.autograd.grad(loss, [ctx, *ode.parameters()])
+    ode_adj = NeuralODE(dataclasses.replace(cfg, ode_adjoint=True), context_dim=2)
+    ode_adj.load_state_dict(ode.state_dict())
+    loss_adj = ode_adj(s0, ctx)[..., :2].pow(2).mean()
+    g_adj = torch.autograd.grad(loss_adj, [ctx, *ode_adj.parameters()])
+    assert torch.allclose(loss, loss_adj, atol=1e-5)
+    for gd, ga in zip(g_direct, g_adj):
+        assert torch.allclose(gd, ga, rtol=1e-2, atol=1e-4)
+    assert ode_adj.nfe_backward > 0 and ode.nfe_backward == 0
+
+
+def test_state_dict_holds_only_the_mlp_weights_after_a_forward():
+    ode = NeuralODE(small_cfg(num_modes=2, ode_layers=2), context_dim=1)
+    ode(state0(), torch.zeros(3, 1))
+    keys = set(ode.state_dict())
+    assert keys == {"dynamics.mlp.weights.0", "dynamics.mlp.weights.1",
+                    "dynamics.mlp.biases.0", "dynamics.mlp.biases.1"}
+    assert ode.dynamics.mlp.weights[0].shape == (2, 5 + 1, 16)  # (m, in, out) batched layout
