@@ -26,6 +26,7 @@ class FeatureConfig:
     map_radius: float = 80.0  #: metres around the target within which polylines are considered
     agent_radius: float = 60.0  #: metres around the target within which neighbours are considered
     predict_types: tuple[str, ...] = ("VEHICLE",)  #: agent types that become prediction targets
+    min_future_steps: int = 10  #: a target needs at least this many valid future steps (else skipped, counted)
 
     def key(self) -> str:
         """A short stable hash of this config, used to key the preprocessing cache."""
