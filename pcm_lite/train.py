@@ -43,8 +43,8 @@ from torch import nn
 from pcm_lite.config import Config
 from pcm_lite.utils import seed_everything, set_threads
 
-#: model names understood by :func:`build` (the ablation variants are switches on ``cfg.model``)
-MODEL_NAMES: tuple[str, ...] = ("pcm", "wayformer_lite")
+#: aliases of :data:`pcm_lite.model.MODEL_VARIANTS` names accepted by :func:`train`
+MODEL_ALIASES: dict[str, str] = {"wayformer_lite": "wayformer"}
 
 
 class NonFiniteLossError(RuntimeError):
@@ -58,28 +58,29 @@ class NonFiniteLossError(RuntimeError):
 # models and configs
 # ------------------------------------------------------------------------------------------------------------
 def resolve_config(cfg: Config, model_name: str = "pcm") -> Config:
-    """Return the config that actually describes ``model_name`` (Wayformer-lite = PCM with both components
-    off).
+    """Return the config that describes ``model_name`` (a name of :data:`pcm_lite.model.MODEL_VARIANTS`).
 
+    E.g. ``'wayformer'`` (alias ``'wayformer_lite'``) = PCM with ``use_ode=False, use_disentangle=False``.
     Storing the resolved config in the checkpoint lets :func:`load_checkpoint` rebuild any variant with
     ``PCM``. Introduced in ``notebooks/07_training.ipynb``.
     """
-    if model_name == "pcm":
-        return cfg
-    if model_name == "wayformer_lite":
-        return cfg.replace(use_ode=False, use_disentangle=False)
-    raise ValueError(f"unknown model_name {model_name!r}; choose one of {MODEL_NAMES}")
+    from pcm_lite.model import MODEL_VARIANTS
+
+    name = MODEL_ALIASES.get(model_name, model_name)
+    if name not in MODEL_VARIANTS:
+        raise ValueError(f"unknown model_name {model_name!r}; choose one of "
+                         f"{sorted(MODEL_VARIANTS) + sorted(MODEL_ALIASES)}")
+    return cfg.replace(**MODEL_VARIANTS[name]) if MODEL_VARIANTS[name] else cfg
 
 
 def build(cfg: Config) -> nn.Module:
-    """Build the PCM network described by ``cfg.model`` (its ``use_ode``/``use_disentangle`` switches
-    included).
+    """Build the PCM network described by ``cfg`` (its ``use_ode`` / ``use_disentangle`` switches included).
 
     Introduced in ``notebooks/07_training.ipynb``.
     """
-    from pcm_lite.model import PCM
+    from pcm_lite.model import build_model
 
-    return PCM(cfg.model)
+    return build_model("pcm", cfg)
 
 
 def default_loss_fn(cfg: Config) -> Callable:
@@ -304,6 +305,7 @@ def train(
 ) -> dict:
     """Train ``model_name`` (``'pcm'`` or ``'wayformer_lite'``) and write ``best.pt``, ``last.pt`` and logs.
 
+    ``model_name``: ``pcm``, ``wayformer`` (or ``wayformer_lite``), ``pcm_no_ode``, ``pcm_no_dis``, ...
     ``train_folders`` / ``val_folders``: ScenarioNet folders (or ready ``Dataset`` objects). Without
     ``val_folders``, ``cfg.train.val_fraction`` of the training scenarios are held out. ``resume``: a
     ``last.pt`` to continue from (same config, same schedule). ``max_steps`` caps the optimiser steps of the
@@ -386,15 +388,15 @@ def train(
             sched.step()
             gstep += 1
             seen += len(batch)
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             sps = len(batch) / max(time.perf_counter() - t0, 1e-9)
             if gstep % log_every == 0:
-                row = {"epoch": epoch + 1, "step": gstep, "loss": float(loss), "lr": lr,
+                row = {"epoch": epoch + 1, "step": gstep, "loss": losses[-1], "lr": lr,
                        "grad_norm": float(gnorm), "samples_per_s": sps}
                 row.update({f"loss_{k}": float(v) for k, v in (parts or {}).items()})
                 step_log.append(row)
             if bar is not None:
-                bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{lr:.2e}", sps=f"{sps:.0f}")
+                bar.set_postfix(loss=f"{losses[-1]:.3f}", lr=f"{lr:.2e}", sps=f"{sps:.0f}")
                 bar.update(1)
         if bar is not None:
             bar.close()
