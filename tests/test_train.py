@@ -199,3 +199,26 @@ def test_same_seed_same_metrics_other_seed_differs(tmp_path):
 def test_max_steps_caps_the_run(tmp_path):
     res = run_tiny(tmp_path, "cap", max_steps=4)
     assert res["steps"] == 4 and res["total_steps"] == 4 and res["completed"]
+
+
+def test_real_pcm_checkpoint_round_trip_rebuilds_from_config(tmp_path):
+    """The real PCM with the default loss (Eq. 7): load_checkpoint rebuilds it from the stored config
+    alone."""
+    cfg = tiny_cfg(epochs=1)
+    res = train(cfg, fake_samples(4, 2), out_dir=tmp_path / "pcm", collate_fn=fake_collate, threads=1,
+                progress=False, max_steps=2)
+    assert res["steps"] == 2 and math.isfinite(res["history"][-1]["val_minFDE6"])
+    model, cfg2, ckpt = load_checkpoint(tmp_path / "pcm" / "best.pt")
+    assert cfg2 == cfg and type(model).__name__ == "PCM" and not model.training
+    assert {"loss_gmm", "loss_gmm_do", "loss_l_do"} <= set(ckpt["step_log"][0])  # Eq. (7) terms are logged
+    batch = fake_collate(fake_samples(1, 2, seed=5))
+    with torch.no_grad():
+        out = model(batch)
+    assert out["traj"].shape == (2, cfg.model.num_modes, T, 5)
+    assert "traj_do" not in out  # eval mode: the original branch only
+    # a Wayformer-lite run stores the resolved switches, so it is rebuilt as Wayformer-lite
+    train(cfg, fake_samples(4, 2), out_dir=tmp_path / "wf", collate_fn=fake_collate, threads=1,
+          progress=False, max_steps=1, model_name="wayformer_lite")
+    wf, wcfg, _ = load_checkpoint(tmp_path / "wf" / "last.pt")
+    assert not wcfg.model.use_ode and not wcfg.model.use_disentangle
+    assert sum(p.numel() for p in wf.parameters()) < sum(p.numel() for p in model.parameters())
