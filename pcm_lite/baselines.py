@@ -21,7 +21,7 @@ respecting ``batch.agents_mask``) and return the model's output format, so every
 
 Both are parameter-free ``nn.Module`` s, so evaluation treats them like trained models.
 
-Introduced in ``notebooks/08_evaluation.ipynb``.
+Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ _CH = {n: i for i, n in enumerate(AGENT_FEATURES)}
 def mode_offsets(m: int) -> torch.Tensor:
     """``k`` = 0, -1, +1, -2, +2, ... for modes 0..m-1 (a float tensor ``(m,)``).
 
-    Introduced in ``notebooks/08_evaluation.ipynb``.
+    Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
     k = [0.0] + [(-1.0 if j % 2 else 1.0) * ((j + 1) // 2) for j in range(1, m)]
     return torch.tensor(k)
@@ -63,7 +63,7 @@ def estimate_yaw_rate(
 ) -> torch.Tensor:
     """Yaw rate ``(B,)`` in rad/s from the heading history of ``agents0 (B, H, F_A)`` (see module docstring).
 
-    Introduced in ``notebooks/08_evaluation.ipynb``.
+    Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
     a = agents0[:, -(window + 1):]  # (B, w + 1, F_A) the last `window` intervals
     mk = mask0[:, -(window + 1):].bool()
@@ -83,7 +83,7 @@ def ctrv_positions(
 ) -> torch.Tensor:
     """Closed-form CTRV positions ``(..., T, 2)``; ``p0 (..., 2)``, ``phi0 / v / omega (...)``, ``t (T,)``.
 
-    Introduced in ``notebooks/08_evaluation.ipynb``.
+    Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
     half = omega[..., None] * t / 2  # (..., T)
     safe = torch.where(half.abs() > 1e-9, half, torch.ones_like(half))
@@ -129,7 +129,7 @@ class _PhysicsBaseline(nn.Module):
 class ConstantVelocity(_PhysicsBaseline):
     """Constant velocity: straight line at the last observed velocity; modes scale the speed by 1 + 0.2 k.
 
-    Introduced in ``notebooks/08_evaluation.ipynb``.
+    Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
 
     def _speed_omega(self, batch, v, k):
@@ -140,7 +140,7 @@ class ConstantVelocity(_PhysicsBaseline):
 class CTRV(_PhysicsBaseline):
     """Constant turn rate and velocity; modes offset the estimated yaw rate by 0.08 k rad/s.
 
-    Introduced in ``notebooks/08_evaluation.ipynb``.
+    Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
 
     def __init__(self, num_modes: int = 6, num_steps: int = 60, dt: float = DT, history_window: int = 10,

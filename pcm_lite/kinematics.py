@@ -13,7 +13,7 @@ The integrators here (:func:`euler_step`, :func:`rk4_step`, :func:`rollout`) are
 autonomous (``f(s) -> ds/dt``): the reference that the tests and the notebook compare ``torchdiffeq`` against.
 Controls that change over time can be closed over by ``f``.
 
-Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+Introduced in ``notebooks/02_bicycle_ode.ipynb``.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def bicycle_field(
     Returns:
         ``(..., 4)`` = (v cos theta, v sin theta, yaw_rate, accel).
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
     _check_state(s)
     theta, v = s[..., 2], s[..., 3]
@@ -63,7 +63,7 @@ def bicycle_field_steer(
 
     theta-dot = v tan(delta) / L; the rest as in :func:`bicycle_field`. ``L = 2.8 m`` is a typical car.
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
     _check_state(s)
     if L <= 0:
@@ -76,7 +76,7 @@ def bicycle_field_steer(
 def euler_step(f: VectorField, s: torch.Tensor, dt: float) -> torch.Tensor:
     """One explicit Euler step ``s + dt f(s)`` (first order: global error O(dt)).
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
     return s + dt * f(s)
 
@@ -84,7 +84,7 @@ def euler_step(f: VectorField, s: torch.Tensor, dt: float) -> torch.Tensor:
 def rk4_step(f: VectorField, s: torch.Tensor, dt: float) -> torch.Tensor:
     """One classical Runge-Kutta step (fourth order: global error O(dt^4)).
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
     k1 = f(s)
     k2 = f(s + 0.5 * dt * k1)
@@ -110,7 +110,7 @@ def rollout(
     Returns:
         ``(..., n, 4)`` the states at ``dt, 2 dt, ..., n dt`` (``(..., n + 1, 4)`` with the initial state).
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
     try:
         step = _STEPS[method]

@@ -5,7 +5,7 @@ For each mode i the kinematic rows of Eq. (1) stay physics, the unknown rows are
     (theta_dot_i, v_dot_i) = MLP_i(x_i, y_i, theta_i, v_i)          (Eq. 2)
     s_i(t_H + j dt) = ODESolve(Phi_i, s(t_H), t_H, t_H + j dt)         (Eq. 3), j = 1..T
 
-Decisions where the paper is silent (also stated in ``notebooks/02_kinematics_neural_ode.ipynb``):
+Decisions where the paper is silent (also stated in ``notebooks/02_bicycle_ode.ipynb``):
 
 * **MLP input.** The state is fed as ``(x / 50 m, y / 50 m, sin theta, cos theta, v / 10 m/s)``: the same
   information as ``(x, y, theta, v)`` but O(1) in size and without the 2 pi jump of theta. With
@@ -30,7 +30,7 @@ Decisions where the paper is silent (also stated in ``notebooks/02_kinematics_ne
   ``cfg.ode_adjoint`` switches to ``odeint_adjoint``. ``.nfe`` counts vector-field evaluations of the last
   forward solve (reset every forward); ``.nfe_backward`` those of the adjoint backward pass.
 
-Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+Introduced in ``notebooks/02_bicycle_ode.ipynb``.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class BatchedMLP(nn.Module):
 
     ``forward(h)`` with ``h`` of shape ``(m, N, in)`` returns ``(m, N, out)``; tanh between layers.
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
 
     def __init__(self, m: int, sizes: list[int]):
@@ -97,7 +97,7 @@ class BatchedMLP(nn.Module):
 class ModeDynamics(nn.Module):
     """The learned rows of Eq. (1) for m modes: ``s (B, m, 4) -> (theta_dot, v_dot)``, each ``(B, m)``.
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
 
     def __init__(
@@ -188,7 +188,7 @@ class NeuralODE(nn.Module):
     t = dt, 2 dt, ..., T dt (t = 0 dropped), T = ``num_steps`` = 60 and dt = 0.1 s by default.
     Optional ``context`` ``(B, c)`` or ``(B, m, c)`` when built with ``context_dim = c > 0``.
 
-    Introduced in ``notebooks/02_kinematics_neural_ode.ipynb``.
+    Introduced in ``notebooks/02_bicycle_ode.ipynb``.
     """
 
     def __init__(
