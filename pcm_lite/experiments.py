@@ -1,0 +1,869 @@
+"""The paper's experiments at laptop scale: zero-shot protocol, ablations, sensitivities, latency,
+``reproduce``.
+
+Introduced in ``notebooks/08_evaluation.ipynb`` (the zero-shot table) and ``notebooks/09_experiments.ipynb``.
+
+**Zero-shot protocol** (paper Section IV, Tables I-II): train on the *source* city only (its validation split
+is carved out of its own training scenarios), then evaluate on the test set of every *unseen* city and on the
+source's own test set (the in-domain reference). Methods: PCM-lite, Wayformer-lite (PCM with both components
+off), constant velocity and CTRV (deterministic: one evaluation, std 0). Learned methods run once per seed; a
+table cell is the mean ± sample standard deviation (ddof = 1) over seeds of the metric *averaged over the
+unseen cities with equal weight* (each city a domain, as the paper's "nuScenes" column is one domain).
+
+**Sharing.** A trained model is identified by its resolved config (training seed included) and its training
+data; runs are cached in ``<out>/runs/<variant>_<hash>_s<seed>/``. PCM at k = 0.5, lambda = 1 is the zero-shot
+PCM, the ablation's full model and a point of both sweeps; Wayformer-lite is the ablation's "neither" row. For
+variants without the disentangled encoder, k and lambda do not enter the model and are normalised out of the
+hash. An interrupted ``reproduce`` picks up finished runs and resumes unfinished ones from ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pcm_lite.config import Config, ModelConfig, get_config
+from pcm_lite.evaluate import METRIC_LABELS, METRICS, csv_table, fmt, markdown_table
+
+#: table row name -> model variant (:data:`pcm_lite.model.MODEL_VARIANTS`) for learned methods
+LEARNED: dict[str, str] = {"PCM-lite": "pcm", "Wayformer-lite": "wayformer"}
+#: table row name -> baseline name (:data:`pcm_lite.evaluate.BASELINES`)
+PHYSICS: dict[str, str] = {"Constant velocity": "cv", "CTRV": "ctrv"}
+#: Table III rows: (disentangled encoder, CausalODE decoder, variant)
+ABLATION_ROWS: tuple[tuple[bool, bool, str], ...] = (
+    (False, False, "wayformer"),
+    (False, True, "pcm_no_dis"),
+    (True, False, "pcm_no_ode"),
+    (True, True, "pcm"),
+)
+METRIC_COLUMNS = [(k, METRIC_LABELS[k]) for k in METRICS]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the plan: how big a reproduction is
+# ----------------------------------------------------------------------------------------------------------
+@dataclass
+class Plan:
+    """Everything that sets the scale of a reproduction (see :func:`quick_plan`, :func:`full_plan`).
+
+    ``data``: ``"sample"`` uses the bundled ``data/sample/<city>/{train,test}``; ``"generate"`` makes
+    ``n_train`` / ``n_test`` scenarios per city with :func:`pcm_lite.synthetic.make_dataset`, cached under
+    :func:`pcm_lite.paths.cache_dir` (never committed). Introduced in ``notebooks/09_experiments.ipynb``.
+    """
+
+    name: str = "quick"
+    seeds: list[int] = field(default_factory=lambda: [0])
+    ablation_seeds: list[int] = field(default_factory=lambda: [0])
+    sweep_seeds: list[int] = field(default_factory=lambda: [0])
+    k_values: list[float] = field(default_factory=lambda: [0.2, 0.5, 0.8])
+    lambda_values: list[float] = field(default_factory=lambda: [0.0, 0.5, 1.0])
+    epochs: int = 4
+    max_steps: int | None = None
+    source: str | None = None  #: None -> the first preset of pcm_lite.synthetic.CITIES that has data
+    cities: list[str] | None = None  #: None -> every city found
+    data: str = "sample"
+    n_train: int = 0
+    n_test: int = 0
+    data_seed: int = 1000
+    preset: str = "lite"
+    model_overrides: dict = field(default_factory=dict)
+    feature_overrides: dict = field(default_factory=dict)
+    train_overrides: dict = field(default_factory=dict)
+    latency_repeats: int = 20
+    figure_scenes: int = 4
+    threads: int | None = None
+
+    def base_config(self) -> Config:
+        """The preset with this plan's overrides (epochs included)."""
+        cfg = get_config(self.preset)
+        cfg = dataclasses.replace(
+            cfg,
+            features=dataclasses.replace(cfg.features, **self.feature_overrides),
+            model=dataclasses.replace(cfg.model, **self.model_overrides),
+            train=dataclasses.replace(cfg.train, epochs=self.epochs, **self.train_overrides),
+        )
+        return cfg
+
+    def label(self) -> str:
+        """A one-line description for tables and the summary."""
+        return (
+            f"{self.name}: preset {self.preset}, {self.epochs} epochs"
+            + (f" (max {self.max_steps} steps)" if self.max_steps else "")
+            + f", seeds {self.seeds}, data {self.data}"
+            + (
+                f" ({self.n_train} train / {self.n_test} test scenarios per city)"
+                if self.data != "sample"
+                else " (bundled data/sample)"
+            )
+        )
+
+
+def quick_plan() -> Plan:
+    """``reproduce --quick`` (<= 5 min on 2 cores): bundled data, 1 seed, 3 sweep points each. Labelled
+    quick."""
+    return Plan(name="quick")
+
+
+def full_plan() -> Plan:
+    """``reproduce`` (<= 60 min on 2 cores): larger generated cities, 3 seeds for the zero-shot table and the
+    ablation, every sweep point of the paper (1 seed)."""
+    return Plan(
+        name="full",
+        seeds=[0, 1, 2],
+        ablation_seeds=[0, 1, 2],
+        sweep_seeds=[0],
+        k_values=[0.2, 0.4, 0.5, 0.6, 0.8],
+        lambda_values=[0.0, 0.25, 0.5, 0.75, 1.0],
+        epochs=8,
+        data="generate",
+        n_train=60,
+        n_test=20,
+        latency_repeats=50,
+        figure_scenes=6,
+    )
+
+
+def tiny_plan() -> Plan:
+    """For tests and smoke runs: 3 scenarios per city, d = 16, 1 layer, 2 steps. Numbers are meaningless."""
+    return Plan(
+        name="tiny",
+        seeds=[0, 1],
+        ablation_seeds=[0],
+        sweep_seeds=[0],
+        k_values=[0.2, 0.5],
+        lambda_values=[0.0, 1.0],
+        epochs=1,
+        max_steps=2,
+        data="generate",
+        n_train=3,
+        n_test=2,
+        data_seed=7,
+        model_overrides=dict(
+            d=16, num_heads=2, num_latents=4, enc_self_layers=1, dec_layers=1, ode_hidden=16, ode_layers=2
+        ),
+        feature_overrides=dict(max_agents=4, max_polylines=8, polyline_points=4),
+        train_overrides=dict(batch_size=8, val_fraction=0.34),
+        latency_repeats=2,
+        figure_scenes=2,
+    )
+
+
+PLANS = {"quick": quick_plan, "full": full_plan, "tiny": tiny_plan}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# data
+# ----------------------------------------------------------------------------------------------------------
+def _has_db(folder: Path) -> bool:
+    return (folder / "dataset_summary.pkl").is_file()
+
+
+def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str, Path]]:
+    """``{city: {'train': folder, 'test': folder}}`` for the plan (generating and caching when asked).
+
+    Introduced in ``notebooks/09_experiments.ipynb``.
+    """
+    from pcm_lite import paths
+
+    if plan.data == "sample":
+        root = paths.sample_dir()
+        found = (
+            sorted(p.name for p in root.iterdir() if _has_db(p / "train") and _has_db(p / "test"))
+            if root.is_dir()
+            else []
+        )
+        cities = plan.cities or _preset_order(found)
+        missing = [c for c in cities if c not in found]
+        if missing or not cities:
+            raise FileNotFoundError(
+                f"{root}: no train/test ScenarioNet databases for {missing or 'any city'}; "
+                "create them with `pcm-lite make-data` or use a plan with data='generate'"
+            )
+        return {c: {"train": root / c / "train", "test": root / c / "test"} for c in cities}
+    if plan.data != "generate":
+        raise ValueError(f"Plan.data must be 'sample' or 'generate', got {plan.data!r}")
+    from pcm_lite.synthetic import CITIES, make_dataset
+
+    cities = plan.cities or list(CITIES)
+    base = workdir if workdir is not None else paths.cache_dir() / "reproduce_data"
+    out = {}
+    for c in cities:
+        folder = Path(base) / f"{c}_n{plan.n_train}-{plan.n_test}_seed{plan.data_seed}"
+        for split, n in (("train", plan.n_train), ("test", plan.n_test)):
+            db = folder / split
+            if not _has_db(db):
+                if db.exists():
+                    shutil.rmtree(db)
+                make_dataset(db, c, n, plan.data_seed, split=split)
+        out[c] = {"train": folder / "train", "test": folder / "test"}
+    return out
+
+
+def _preset_order(names: Sequence[str]) -> list[str]:
+    try:
+        from pcm_lite.synthetic import CITIES
+
+        order = [c for c in CITIES if c in names]
+        return order + sorted(set(names) - set(order))
+    except ImportError:  # pragma: no cover - the generator ships with the package
+        return sorted(names)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# runs: train once, evaluate on every city, cache
+# ----------------------------------------------------------------------------------------------------------
+def variant_config(base: Config, variant: str, seed: int, **model_overrides) -> Config:
+    """The resolved config of ``variant`` at ``seed`` with ``model_overrides`` (e.g. ``k=0.2``)."""
+    from pcm_lite.train import resolve_config
+
+    cfg = base.replace(**model_overrides) if model_overrides else base
+    cfg = resolve_config(cfg, variant)
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
+
+
+def run_key(cfg: Config, train_folder: Path, max_steps: int | None) -> str:
+    """12 hex digits identifying a training run: normalised config, data folder, step cap."""
+    d = cfg.to_dict()
+    if not cfg.model.use_disentangle:  # k and lambda do not enter the model
+        d["model"]["k"], d["model"]["lambda_do"] = ModelConfig.k, ModelConfig.lambda_do
+    d["name"] = ""
+    blob = json.dumps(
+        {"cfg": d, "data": str(Path(train_folder).resolve()), "max_steps": max_steps},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def evaluate_cities(predictor, cfg: Config, test_sets: dict[str, Path], batch_size: int = 64) -> dict:
+    """``{city: {metric: float, 'n': int}}`` of ``predictor`` on each city's test folder."""
+    from pcm_lite.evaluate import evaluate
+
+    out = {}
+    for city, folder in test_sets.items():
+        res = evaluate(predictor, [folder], cfg, batch_size=batch_size)
+        out[city] = res["groups"].get("all", {k: float("nan") for k in METRICS}) | {"n": res["n"]}
+    return out
+
+
+def run_spec(spec: dict) -> dict:
+    """Train (or reuse, or resume) one run and evaluate it on every test set; returns the run's record.
+
+    ``spec``: ``variant``, ``config`` (dict), ``train`` (folder), ``tests`` ({city: folder}), ``run_dir``,
+    ``max_steps``, ``threads``, ``progress``. Writes ``<run_dir>/result.json``. Module-level so that a process
+    pool can run it.
+    """
+    from pcm_lite.train import load_checkpoint, train
+    from pcm_lite.utils import set_threads
+
+    set_threads(spec.get("threads"))
+    run_dir = Path(spec["run_dir"])
+    done = run_dir / "result.json"
+    if done.is_file():
+        rec = json.loads(done.read_text())
+        rec["reused"] = True
+        return rec
+    cfg = Config.from_dict(spec["config"])
+    last = run_dir / "last.pt"
+    resume = None
+    if last.is_file():
+        import torch
+
+        ck = torch.load(last, map_location="cpu", weights_only=True)
+        resume = last if int(ck["global_step"]) < int(ck["total_steps"]) else None
+    t0 = time.perf_counter()
+    if resume is not None or not (run_dir / "best.pt").is_file():
+        res = train(
+            cfg,
+            [spec["train"]],
+            out_dir=run_dir,
+            resume=resume,
+            model_name="pcm",
+            max_steps=spec.get("max_steps"),
+            threads=spec.get("threads"),
+            progress=spec.get("progress", False),
+        )
+        train_wall = res["wall_s"]
+        history = res["history"]
+    else:
+        train_wall = float("nan")
+        history = json.loads((run_dir / "history.json").read_text())
+    model, cfg, _ = load_checkpoint(run_dir / "best.pt")
+    t1 = time.perf_counter()
+    per_city = evaluate_cities(model, cfg, {c: Path(p) for c, p in spec["tests"].items()})
+    rec = {
+        "variant": spec["variant"],
+        "seed": cfg.train.seed,
+        "key": spec["key"],
+        "run_dir": str(run_dir),
+        "train_wall_s": train_wall,
+        "eval_wall_s": time.perf_counter() - t1,
+        "wall_s": time.perf_counter() - t0,
+        "history": history,
+        "cities": per_city,
+        "k": cfg.model.k,
+        "lambda_do": cfg.model.lambda_do,
+        "reused": False,
+    }
+    done.write_text(json.dumps(rec, indent=1, default=float))
+    return rec
+
+
+class RunRegistry:
+    """Collects the distinct training runs an experiment needs, then runs them (sequentially or ``jobs`` at
+    once, each single-threaded) and hands back records by request. Introduced in
+    ``notebooks/09_experiments.ipynb``."""
+
+    def __init__(
+        self,
+        plan: Plan,
+        data: dict[str, dict[str, Path]],
+        source: str,
+        out_dir: Path,
+        jobs: int = 1,
+        progress: bool = True,
+    ):
+        self.plan, self.data, self.source, self.out_dir = plan, data, source, Path(out_dir)
+        self.jobs, self.progress = max(1, int(jobs)), progress
+        self.base = plan.base_config()
+        self.specs: dict[str, dict] = {}
+        self.records: dict[str, dict] = {}
+
+    def request(self, variant: str, seed: int, **model_overrides) -> str:
+        """Register a run and return its key (identical configurations share one key)."""
+        cfg = variant_config(self.base, variant, seed, **model_overrides)
+        train_folder = self.data[self.source]["train"]
+        key = run_key(cfg, train_folder, self.plan.max_steps)
+        if key not in self.specs:
+            self.specs[key] = {
+                "variant": variant,
+                "key": key,
+                "config": cfg.to_dict(),
+                "train": str(train_folder),
+                "tests": {c: str(d["test"]) for c, d in self.data.items()},
+                "run_dir": str(self.out_dir / "runs" / f"{variant}_{key}_s{seed}"),
+                "max_steps": self.plan.max_steps,
+                "threads": 1 if self.jobs > 1 else self.plan.threads,
+                "progress": self.progress and self.jobs == 1,
+            }
+        return key
+
+    def run_all(self) -> None:
+        """Run every requested run that has no record yet."""
+        todo = [s for k, s in self.specs.items() if k not in self.records]
+        if not todo:
+            return
+        if self.jobs == 1 or len(todo) == 1:
+            for i, spec in enumerate(todo):
+                self._log(f"[{i + 1}/{len(todo)}] {spec['variant']} {Path(spec['run_dir']).name}")
+                self.records[spec["key"]] = run_spec(spec)
+            return
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        ctx = mp.get_context("spawn")  # no fork after torch has started its thread pools
+        with ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx) as pool:
+            futs = {pool.submit(run_spec, s): s for s in todo}
+            for i, fut in enumerate(as_completed(futs)):
+                spec = futs[fut]
+                self.records[spec["key"]] = fut.result()
+                self._log(f"[{i + 1}/{len(todo)}] done {spec['variant']} {Path(spec['run_dir']).name}")
+
+    def get(self, key: str) -> dict:
+        """The record of a finished run."""
+        return self.records[key]
+
+    def _log(self, msg: str) -> None:
+        if self.progress:
+            print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# statistics and tables
+# ----------------------------------------------------------------------------------------------------------
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof = 1; 0 for a single value) of finite ``values``."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(float(x))], dtype=float)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
+
+
+def unseen_mean(per_city: dict[str, dict], source: str, metric: str) -> float:
+    """Equal-weight mean over the unseen cities (every city except ``source``) of one metric."""
+    vals = [row[metric] for c, row in per_city.items() if c != source]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def summarize_method(per_seed: dict[int, dict[str, dict]], source: str) -> dict:
+    """Seeds -> cities -> metrics into ``{'unseen': {m: (mean, std)}, 'in_domain': {...}, 'cities': {c:
+    {...}}, 'gap': {m: (mean, std)}}`` (gap = unseen / in-domain - 1, per seed)."""
+    seeds = sorted(per_seed)
+    cities = sorted({c for s in seeds for c in per_seed[s]})
+    out = {"unseen": {}, "in_domain": {}, "cities": {c: {} for c in cities}, "gap": {}, "seeds": seeds}
+    for m in METRICS:
+        un = [unseen_mean(per_seed[s], source, m) for s in seeds]
+        ind = [per_seed[s][source][m] if source in per_seed[s] else float("nan") for s in seeds]
+        out["unseen"][m] = mean_std(un)
+        out["in_domain"][m] = mean_std(ind)
+        out["gap"][m] = mean_std(
+            [u / i - 1 if i and math.isfinite(i) and i > 0 else float("nan") for u, i in zip(un, ind)]
+        )
+        for c in cities:
+            out["cities"][c][m] = mean_std([per_seed[s][c][m] for s in seeds if c in per_seed[s]])
+    return out
+
+
+def zero_shot_tables(results: dict[str, dict[int, dict[str, dict]]], source: str) -> dict[str, list[dict]]:
+    """Rows of the zero-shot tables from ``results[method][seed][city] = {metric: value}``.
+
+    ``main``: rows = methods, columns = the four metrics averaged over the unseen cities (mean ± std over
+    seeds), like the paper's Tables I-II. ``cities``: minFDE6 per city (source marked ``(in-domain)``).
+    ``gap``: in-domain vs unseen minFDE6 per method. Introduced in ``notebooks/08_evaluation.ipynb``.
+    """
+    summ = {name: summarize_method(per_seed, source) for name, per_seed in results.items()}
+    main, cities, gap = [], [], []
+    for name, s in summ.items():
+        main.append({"method": name, **s["unseen"], "seeds": len(s["seeds"])})
+        row = {"method": name}
+        for c, vals in s["cities"].items():
+            row[c] = vals["minFDE6"]
+        cities.append(row)
+        gap.append(
+            {
+                "method": name,
+                "in_domain": s["in_domain"]["minFDE6"],
+                "unseen": s["unseen"]["minFDE6"],
+                "gap": s["gap"]["minFDE6"],
+            }
+        )
+    return {"main": main, "cities": cities, "gap": gap, "summary": summ}
+
+
+def relative_margin(better: float, worse: float) -> float:
+    """``1 - better / worse`` (0.10 = 10 % below)."""
+    return 1.0 - better / worse if worse and math.isfinite(worse) and worse > 0 else float("nan")
+
+
+def write_table(
+    rows: list[dict], columns: list[tuple[str, str]], out_dir: Path, name: str, title: str, note: str = ""
+) -> dict[str, Path]:
+    """Write ``<name>.md`` (title, table, note) and ``<name>.csv``; return their paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / f"{name}.md"
+    csv = out_dir / f"{name}.csv"
+    body = f"### {title}\n\n" + markdown_table(rows, columns) + (f"\n{note}\n" if note else "")
+    md.write_text(body)
+    csv.write_text(csv_table(rows, columns))
+    return {"markdown": md, "csv": csv, "text": body}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the experiments
+# ----------------------------------------------------------------------------------------------------------
+def _per_seed(reg: RunRegistry, keys: dict[int, str]) -> dict[int, dict[str, dict]]:
+    return {seed: reg.get(k)["cities"] for seed, k in keys.items()}
+
+
+def baseline_results(plan: Plan, data: dict[str, dict[str, Path]], seeds: Sequence[int]) -> dict:
+    """``{row name: {seed: {city: metrics}}}`` of the physics baselines (deterministic: evaluated once)."""
+    from pcm_lite.evaluate import make_baseline
+
+    cfg = plan.base_config()
+    tests = {c: d["test"] for c, d in data.items()}
+    out = {}
+    for name, b in PHYSICS.items():
+        per_city = evaluate_cities(make_baseline(b, cfg.model.num_modes), cfg, tests)
+        out[name] = {s: per_city for s in seeds}
+    return out
+
+
+def sweep_rows(reg: RunRegistry, param: str, values: Sequence[float], keys: dict, source: str) -> list[dict]:
+    """Rows ``{param: value, metric: (mean, std)}`` (unseen-city mean over seeds) of a k or lambda sweep."""
+    rows = []
+    for v in values:
+        s = summarize_method(_per_seed(reg, keys[v]), source)
+        rows.append({param: v, **s["unseen"], "in_domain_minFDE6": s["in_domain"]["minFDE6"]})
+    return rows
+
+
+def reproduce(
+    plan: Plan,
+    out_dir: str | Path | None = None,
+    jobs: int = 1,
+    progress: bool = True,
+    figures_dir: str | Path | None = None,
+    skip: Sequence[str] = (),
+) -> dict:
+    """Run every experiment of the plan and write tables, figures and ``SUMMARY.md`` to ``out_dir``.
+
+    ``skip`` may name ``ablation``, ``k``, ``lambda``, ``latency``, ``figures``. Returns a dict of the
+    headline numbers, the wall times and the written files. Introduced in ``notebooks/09_experiments.ipynb``.
+    """
+    from pcm_lite import paths
+
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir) if out_dir is not None else paths.results_dir()
+    fig_dir = Path(figures_dir) if figures_dir is not None else out_dir / "figures"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    if plan.threads is not None or jobs == 1:
+        from pcm_lite.utils import set_threads
+
+        set_threads(plan.threads)
+    walls: dict[str, float] = {}
+
+    t = time.perf_counter()
+    data = prepare_data(plan, out_dir / "_data" if plan.name == "tiny" else None)
+    source = plan.source or next(iter(data))
+    if source not in data:
+        raise ValueError(f"source city {source!r} has no data; cities: {sorted(data)}")
+    walls["data"] = time.perf_counter() - t
+    _warm_cache(plan, data)  # featurise once in this process (workers then read the cache)
+    walls["features"] = time.perf_counter() - t - walls["data"]
+
+    reg = RunRegistry(plan, data, source, out_dir, jobs=jobs, progress=progress)
+    zs_keys = {name: {s: reg.request(v, s) for s in plan.seeds} for name, v in LEARNED.items()}
+    abl_keys = (
+        {}
+        if "ablation" in skip
+        else {v: {s: reg.request(v, s) for s in plan.ablation_seeds} for _, _, v in ABLATION_ROWS}
+    )
+    k_keys = (
+        {}
+        if "k" in skip
+        else {k: {s: reg.request("pcm", s, k=k) for s in plan.sweep_seeds} for k in plan.k_values}
+    )
+    lam_keys = (
+        {}
+        if "lambda" in skip
+        else {
+            lam: {s: reg.request("pcm", s, lambda_do=lam) for s in plan.sweep_seeds}
+            for lam in plan.lambda_values
+        }
+    )
+    n_requests = sum(len(v) for d in (zs_keys, abl_keys, k_keys, lam_keys) for v in d.values())
+    if progress:
+        print(
+            f"reproduce [{plan.label()}]: source {source}, {len(data)} cities, {len(reg.specs)} distinct "
+            f"training runs for {n_requests} table cells (shared where the config is identical)",
+            flush=True,
+        )
+    t = time.perf_counter()
+    reg.run_all()
+    walls["training+evaluation"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    results = {name: _per_seed(reg, keys) for name, keys in zs_keys.items()}
+    results.update(baseline_results(plan, data, plan.seeds))
+    walls["baselines"] = time.perf_counter() - t
+    written: dict[str, dict] = {}
+    unseen = [c for c in data if c != source]
+    quick_note = (
+        ""
+        if plan.name == "full"
+        else (
+            f"**{plan.name.upper()} RUN** ({plan.label()}): smaller than the full reproduction; "
+            "numbers are indicative only."
+        )
+    )
+    tabs = zero_shot_tables(results, source)
+    written["zero_shot"] = write_table(
+        tabs["main"],
+        [("method", "Method"), *METRIC_COLUMNS, ("seeds", "seeds")],
+        out_dir,
+        "zero_shot",
+        f"Zero-shot: trained on {source}, evaluated on the unseen cities ({', '.join(unseen)}) -- mean ± std "
+        f"over seeds {plan.seeds} of the unseen-city average",
+        quick_note,
+    )
+    city_cols = [("method", "Method")] + [(c, f"{c}{' (in-domain)' if c == source else ''}") for c in data]
+    written["zero_shot_cities"] = write_table(
+        tabs["cities"],
+        city_cols,
+        out_dir,
+        "zero_shot_cities",
+        f"minFDE6 per test city (trained on {source})",
+        quick_note,
+    )
+    written["domain_gap"] = write_table(
+        tabs["gap"],
+        [
+            ("method", "Method"),
+            ("in_domain", f"minFDE6 in-domain ({source})"),
+            ("unseen", "minFDE6 unseen (mean)"),
+            ("gap", "unseen / in-domain - 1"),
+        ],
+        out_dir,
+        "domain_gap",
+        "Domain gap: in-domain vs unseen minFDE6",
+        quick_note,
+    )
+    headline = _headline(tabs["summary"])
+
+    from pcm_lite import viz_results
+
+    viz_results.plot_city_bars(tabs["summary"], source, fig_dir / "zero_shot_cities.png")
+    viz_results.plot_loss_curves(
+        {name: reg.get(keys[min(keys)])["history"] for name, keys in zs_keys.items()},
+        fig_dir / "loss_curves.png",
+    )
+
+    if abl_keys:
+        rows = []
+        for dis, ode, v in ABLATION_ROWS:
+            s = summarize_method(_per_seed(reg, abl_keys[v]), source)
+            rows.append({"a": "✓" if dis else "×", "b": "✓" if ode else "×", "variant": v, **s["unseen"]})
+        written["ablation"] = write_table(
+            rows,
+            [
+                ("a", "(a) disentangled encoder"),
+                ("b", "(b) CausalODE decoder"),
+                ("variant", "variant"),
+                *METRIC_COLUMNS,
+            ],
+            out_dir,
+            "ablation",
+            f"Ablation (Table III): trained on {source}, unseen-city mean over seeds {plan.ablation_seeds}",
+            quick_note,
+        )
+        viz_results.plot_ablation(rows, fig_dir / "ablation.png")
+    if k_keys:
+        rows = sweep_rows(reg, "k", plan.k_values, k_keys, source)
+        written["k_sensitivity"] = write_table(
+            rows,
+            [("k", "k"), *METRIC_COLUMNS],
+            out_dir,
+            "k_sensitivity",
+            f"Domain-invariant fraction k (Table IV): unseen-city mean, seeds {plan.sweep_seeds}",
+            quick_note,
+        )
+        viz_results.plot_sweep(rows, "k", fig_dir / "k_sensitivity.png")
+    if lam_keys:
+        rows = sweep_rows(reg, "lambda", plan.lambda_values, lam_keys, source)
+        written["lambda_sensitivity"] = write_table(
+            rows,
+            [("lambda", "λ"), *METRIC_COLUMNS],
+            out_dir,
+            "lambda_sensitivity",
+            f"Weight λ of L_do (Fig. 4): unseen-city mean, seeds {plan.sweep_seeds}",
+            quick_note,
+        )
+        viz_results.plot_sweep(rows, "lambda", fig_dir / "lambda_sensitivity.png")
+    walls["tables"] = time.perf_counter() - t - walls["baselines"]
+
+    if "latency" not in skip:
+        t = time.perf_counter()
+        rows = latency_rows(plan)
+        written["latency"] = write_table(
+            rows,
+            [("method", "Method"), ("ms", "latency (ms, batch 1)"), ("params", "parameters")],
+            out_dir,
+            "latency",
+            f"Inference latency (Table V), batch 1, CPU {platform.processor() or platform.machine()}",
+            "Median of repeated forward passes of the original branch in eval mode (pcm_lite.bench.latency).",
+        )
+        viz_results.plot_latency(rows, fig_dir / "latency.png")
+        walls["latency"] = time.perf_counter() - t
+
+    if "figures" not in skip:
+        t = time.perf_counter()
+        ckpts = {
+            "PCM-lite": Path(reg.get(zs_keys["PCM-lite"][min(plan.seeds)])["run_dir"]) / "best.pt",
+            "Wayformer-lite": Path(reg.get(zs_keys["Wayformer-lite"][min(plan.seeds)])["run_dir"])
+            / "best.pt",
+        }
+        qualitative_figure(
+            ckpts,
+            {c: data[c]["test"] for c in unseen},
+            fig_dir / "qualitative.png",
+            n_scenes=plan.figure_scenes,
+        )
+        walls["qualitative figure"] = time.perf_counter() - t
+
+    walls["total"] = time.perf_counter() - t_start
+    summary = write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir)
+    return {
+        "headline": headline,
+        "walls": walls,
+        "files": {k: v["markdown"] for k, v in written.items()},
+        "summary": summary,
+        "source": source,
+        "runs": len(reg.specs),
+        "tables": tabs,
+    }
+
+
+def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> None:
+    from pcm_lite.dataset import ScenarioDataset
+
+    cfg = plan.base_config()
+    for d in data.values():
+        for split in ("train", "test"):
+            ScenarioDataset([d[split]], cfg.features)
+
+
+def _headline(summary: dict) -> dict:
+    """The bar of issue 4: PCM's unseen minFDE6 relative to Wayformer-lite's and constant velocity's."""
+    get = lambda name: summary.get(name, {}).get("unseen", {}).get("minFDE6", (float("nan"),))[0]
+    pcm, wf, cv = get("PCM-lite"), get("Wayformer-lite"), get("Constant velocity")
+    return {
+        "pcm_minFDE6": pcm,
+        "wayformer_minFDE6": wf,
+        "cv_minFDE6": cv,
+        "margin_vs_wayformer": relative_margin(pcm, wf),
+        "margin_vs_cv": relative_margin(pcm, cv),
+        "bar_wayformer_met": relative_margin(pcm, wf) >= 0.10,
+        "bar_cv_met": relative_margin(pcm, cv) >= 0.30,
+    }
+
+
+def latency_rows(plan: Plan) -> list[dict]:
+    """Table V rows: median batch-1 latency (ms) and parameter count of every model, physics baselines too."""
+    from pcm_lite.bench import latency as bench_latency
+    from pcm_lite.evaluate import make_baseline
+    from pcm_lite.model import build_model, count_parameters
+
+    cfg = plan.base_config()
+    rows = []
+    models = {
+        "PCM-lite": build_model("pcm", cfg),
+        "Wayformer-lite": build_model("wayformer", cfg),
+        "PCM w/o ODE": build_model("pcm_no_ode", cfg),
+        "PCM w/o disentangle": build_model("pcm_no_dis", cfg),
+    }
+    for name, model in models.items():
+        ms = bench_latency.measure_latency(model, cfg, repeats=plan.latency_repeats)
+        rows.append({"method": name, "ms": ms, "params": count_parameters(model)})
+    for name, b in PHYSICS.items():
+        ms = bench_latency.measure_latency(make_baseline(b), cfg, repeats=plan.latency_repeats)
+        rows.append({"method": name, "ms": ms, "params": 0})
+    return rows
+
+
+def qualitative_figure(
+    checkpoints: dict[str, Path], test_sets: dict[str, Path], path: Path, n_scenes: int = 4
+) -> Path:
+    """Fig. 3 at laptop scale: the same unseen scenes, the best mode (min-FDE) of PCM-lite, Wayformer-lite and
+    CTRV against the ground truth, drawn in the target's frame over the batch's map polylines.
+
+    Scenes are chosen deterministically: per unseen city, the samples whose ground truth turns the most
+    (largest lateral end displacement), one per scenario. Introduced in ``notebooks/08_evaluation.ipynb``.
+    """
+    import torch
+
+    from pcm_lite import viz_results
+    from pcm_lite.dataset import ScenarioDataset, collate
+    from pcm_lite.evaluate import make_baseline
+    from pcm_lite.train import load_checkpoint
+
+    loaded = {name: load_checkpoint(p) for name, p in checkpoints.items()}
+    cfg = next(iter(loaded.values()))[1]
+    picks = []
+    per_city = max(1, math.ceil(n_scenes / max(1, len(test_sets))))
+    for folder in test_sets.values():
+        ds = ScenarioDataset([folder], cfg.features)
+        cands = []
+        for i in range(len(ds)):
+            s = ds[i]
+            tgt, msk = np.asarray(s["target"]), np.asarray(s["target_mask"]).astype(bool)
+            if msk.sum() < len(msk) * 0.9:
+                continue
+            cands.append((-abs(float(tgt[msk][-1, 1])), str(s["meta"].get("scenario_id")), i))
+        seen, chosen = set(), []
+        for _, sid, i in sorted(cands):
+            if sid in seen:
+                continue
+            seen.add(sid)
+            chosen.append(ds[i])
+            if len(chosen) >= per_city:
+                break
+        picks += chosen
+    picks = picks[:n_scenes]
+    if not picks:
+        raise ValueError(f"no test samples with a full future in {sorted(test_sets)}")
+    batch = collate(picks)
+    preds = {}
+    with torch.no_grad():
+        for name, (model, _, _) in loaded.items():
+            preds[name] = model.eval()(batch)
+        preds["CTRV"] = make_baseline("ctrv", cfg.model.num_modes)(batch)
+    return viz_results.plot_predictions(batch, preds, path)
+
+
+def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir) -> Path:
+    """``SUMMARY.md``: the command, the plan, wall times, every table, the bar check and the figures."""
+    lines = [f"# pcm-lite reproduction ({plan.name})", ""]
+    cmd = (
+        "pcm-lite " + " ".join(sys.argv[1:])
+        if Path(sys.argv[0]).name in ("pcm-lite", "cli.py")
+        else f"pcm_lite.experiments.reproduce({plan.name}_plan())"
+    )
+    lines += [
+        f"- command: `{cmd}`",
+        f"- plan: {plan.label()}",
+        f"- source city: **{source}**; unseen cities: {', '.join(c for c in data if c != source)}",
+        f"- distinct training runs: {len(reg.specs)} "
+        f"(reused from an earlier run: {sum(1 for r in reg.records.values() if r.get('reused'))})",
+        f"- machine: {platform.platform()}, python {platform.python_version()}",
+        "- wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items()),
+        "",
+    ]
+    if plan.name != "full":
+        lines += [
+            f"> **{plan.name.upper()} RUN** -- fewer epochs / seeds / sweep points than the full "
+            "reproduction (`pcm-lite reproduce`); the numbers below are indicative only.",
+            "",
+        ]
+    h = headline
+    lines += [
+        "## The bar (issue 4)",
+        "",
+        f"PCM-lite unseen minFDE6 {fmt(h['pcm_minFDE6'])} m vs Wayformer-lite "
+        f"{fmt(h['wayformer_minFDE6'])} m "
+        f"(margin {100 * h['margin_vs_wayformer']:.1f} %, goal ≥ 10 %: "
+        f"{'met' if h['bar_wayformer_met'] else 'NOT met'}) and constant velocity {fmt(h['cv_minFDE6'])} m "
+        f"(margin {100 * h['margin_vs_cv']:.1f} %, goal ≥ 30 %: {'met' if h['bar_cv_met'] else 'NOT met'}).",
+        "",
+    ]
+    for v in written.values():
+        lines += [v["text"], ""]
+    figs = sorted(p.name for p in fig_dir.glob("*.png"))
+    rel = _rel(fig_dir, out_dir)
+    lines += ["## Figures", ""] + [f"![{f}]({rel}/{f})" for f in figs] + [""]
+    path = out_dir / "SUMMARY.md"
+    path.write_text("\n".join(lines))
+    (out_dir / "summary.json").write_text(
+        json.dumps(
+            {
+                "plan": dataclasses.asdict(plan),
+                "source": source,
+                "headline": headline,
+                "walls": walls,
+                "runs": {
+                    k: {kk: vv for kk, vv in r.items() if kk != "history"} for k, r in reg.records.items()
+                },
+            },
+            indent=1,
+            default=float,
+        )
+    )
+    return path
+
+
+def _rel(path: Path, start: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(Path(start).resolve()))
+    except ValueError:
+        return str(path)

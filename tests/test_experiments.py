@@ -1,0 +1,78 @@
+"""Tests of pcm_lite.experiments: the zero-shot table builder, run sharing, a tiny end-to-end reproduce."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pcm_lite.config import lite
+from pcm_lite.evaluate import METRICS
+from pcm_lite.experiments import (
+    mean_std,
+    relative_margin,
+    run_key,
+    summarize_method,
+    variant_config,
+    zero_shot_tables,
+)
+
+
+def fake_city(v: float) -> dict:
+    """A city row whose four metrics derive from one number."""
+    return {"minADE6": v / 2, "minFDE6": v, "brier_minFDE": v + 0.5, "miss_rate": min(1.0, v / 10)}
+
+
+def fake_results() -> dict:
+    """results[method][seed][city]: PCM better on unseen cities; the baseline is seed-independent."""
+    pcm = {s: {"home": fake_city(1.0 + 0.1 * s), "a": fake_city(2.0 + 0.2 * s), "b": fake_city(3.0 + 0.2 * s)}
+           for s in (0, 1, 2)}
+    wf = {s: {"home": fake_city(0.9), "a": fake_city(3.0 + s), "b": fake_city(5.0 + s)} for s in (0, 1, 2)}
+    cv = {s: {"home": fake_city(6.0), "a": fake_city(6.0), "b": fake_city(8.0)} for s in (0, 1, 2)}
+    return {"PCM-lite": pcm, "Wayformer-lite": wf, "Constant velocity": cv}
+
+
+def test_mean_std_uses_sample_std_and_ignores_nan():
+    m, s = mean_std([1.0, 2.0, 3.0])
+    assert m == pytest.approx(2.0) and s == pytest.approx(1.0)  # ddof = 1
+    assert mean_std([4.0]) == (4.0, 0.0)
+    assert mean_std([1.0, float("nan"), 3.0])[0] == pytest.approx(2.0)
+    assert all(math.isnan(x) for x in mean_std([]))
+
+
+def test_zero_shot_table_means_and_stds():
+    tabs = zero_shot_tables(fake_results(), source="home")
+    main = {r["method"]: r for r in tabs["main"]}
+    # PCM unseen minFDE per seed: (2 + 3)/2 + 0.2 s = 2.5, 2.7, 2.9 -> mean 2.7, std 0.2
+    m, s = main["PCM-lite"]["minFDE6"]
+    assert m == pytest.approx(2.7) and s == pytest.approx(0.2)
+    # Wayformer: (3 + 5)/2 + s = 4, 5, 6 -> 5 ± 1
+    assert main["Wayformer-lite"]["minFDE6"] == pytest.approx((5.0, 1.0))
+    assert main["Constant velocity"]["minFDE6"] == pytest.approx((7.0, 0.0))
+    assert main["PCM-lite"]["minADE6"][0] == pytest.approx(1.35)
+    assert set(METRICS) <= set(main["PCM-lite"]) and main["PCM-lite"]["seeds"] == 3
+    # the in-domain reference is kept apart from the unseen average
+    gap = {r["method"]: r for r in tabs["gap"]}
+    assert gap["Wayformer-lite"]["in_domain"] == pytest.approx((0.9, 0.0))
+    assert gap["Wayformer-lite"]["gap"][0] == pytest.approx(np.mean([4 / 0.9 - 1, 5 / 0.9 - 1, 6 / 0.9 - 1]))
+    cities = {r["method"]: r for r in tabs["cities"]}
+    assert cities["PCM-lite"]["a"] == pytest.approx((2.2, 0.2)) and "home" in cities["PCM-lite"]
+    assert relative_margin(2.7, 5.0) == pytest.approx(0.46)
+
+
+def test_summarize_method_single_seed_has_zero_std():
+    s = summarize_method({0: {"home": fake_city(1.0), "a": fake_city(2.0)}}, "home")
+    assert s["unseen"]["minFDE6"] == (2.0, 0.0) and s["in_domain"]["minFDE6"] == (1.0, 0.0)
+
+
+def test_run_key_shares_identical_configs(tmp_path):
+    base = lite()
+    pcm = run_key(variant_config(base, "pcm", 0), tmp_path, None)
+    assert run_key(variant_config(base, "pcm", 0, k=0.5, lambda_do=1.0), tmp_path, None) == pcm  # sweep point
+    assert run_key(variant_config(base, "pcm", 0, k=0.2), tmp_path, None) != pcm
+    assert run_key(variant_config(base, "pcm", 1), tmp_path, None) != pcm
+    wf = run_key(variant_config(base, "wayformer", 0), tmp_path, None)
+    # k and lambda do not enter a model without the disentangled encoder
+    assert run_key(variant_config(base, "wayformer", 0, k=0.2), tmp_path, None) == wf
+    assert run_key(variant_config(base, "pcm_no_ode", 0), tmp_path, None) not in (pcm, wf)
