@@ -95,7 +95,8 @@ MAP_TYPE_OF: dict[str, str] = {
 SKIP_REASONS: dict[str, str] = {
     "unknown_track": "tracks_to_predict names a track that is not in the file",
     "not_predict_type": "a tracks_to_predict entry whose type is not in cfg.predict_types",
-    "missing_anchor": "the target is not valid at the anchor step t_H",
+    "missing_anchor": "a candidate (tracks_to_predict entry, or any predict-type track when the file lists "
+                      "none) is not valid at the anchor step t_H",
     "short_future": "fewer than cfg.min_future_steps valid future steps",
     "ambiguous_anchor": "no current_time_index and too short for T_H + T steps (truncated window)",
     "non_finite": "a NaN/inf reached the sample (bad values at valid steps)",
