@@ -1,0 +1,88 @@
+"""Tests of pcm_lite.decoder: rollout queries, causal attention layers, the residual GMM head."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from pcm_lite.config import lite
+from pcm_lite.decoder import RHO_LIMIT, CausalODEDecoder, RolloutQuery, rollout_features
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+
+
+def _ctx(B=2):
+    cfg = lite().model
+    return cfg, torch.randn(B, cfg.num_latents, cfg.d, generator=torch.Generator().manual_seed(0))
+
+
+def _state0(B=2):
+    return torch.tensor([[0.0, 0.0, 0.0, 8.0], [0.0, 0.0, 0.0, 2.0]])[:B]
+
+
+def test_rollout_features_normalise():
+    r = torch.tensor([[20.0, -40.0, 0.0, 10.0]])
+    assert torch.allclose(rollout_features(r), torch.tensor([[1.0, -2.0, 0.0, 1.0, 1.0]]))
+
+
+def test_query_has_per_mode_embedding():
+    q = RolloutQuery(16, 6)
+    same = torch.zeros(1, 6, 60, 4)  # identical rollouts for all modes
+    out = q(same)
+    assert out.shape == (1, 6, 16)
+    assert not torch.allclose(out[0, 0], out[0, 1])
+    with pytest.raises(ValueError, match="rollout"):
+        q(torch.zeros(1, 6, 30, 4))
+
+
+@pytest.mark.parametrize("residual", [True, False])
+def test_shapes_attention_and_residual_prior(residual):
+    cfg, C = _ctx()
+    dec = CausalODEDecoder(dataclasses.replace(cfg, ode_residual=residual)).eval()
+    with torch.no_grad():
+        S = dec.rollout(_state0())
+        out = dec(C, S, return_attn=True)
+    m, H = cfg.num_modes, cfg.num_heads
+    assert S.shape == (2, m, 60, 4)
+    assert out["traj"].shape == (2, m, 60, 5) and out["logits"].shape == (2, m)
+    assert out["traj"][..., 4].abs().max() <= RHO_LIMIT
+    assert len(out["attn"]["cross"]) == cfg.dec_layers
+    for a in out["attn"]["cross"]:
+        assert a.shape == (2, H, m, cfg.num_latents)
+        assert torch.allclose(a.sum(-1), torch.ones(2, H, m), atol=1e-5)
+    for a in out["attn"]["self"]:
+        assert a.shape == (2, H, m, m) and torch.allclose(a.sum(-1), torch.ones(2, H, m), atol=1e-5)
+    dist = (out["traj"][..., :2] - S[..., :2]).abs().max()
+    if residual:  # untrained residual decoder = the physics rollout exactly
+        assert dist < 1e-5
+    else:
+        assert dist > 1.0
+
+
+def test_learned_queries_without_ode():
+    cfg, C = _ctx()
+    dec = CausalODEDecoder(dataclasses.replace(cfg, use_ode=False))
+    assert dec.ode is None
+    out = dec(C)
+    assert out["traj"].shape == (2, cfg.num_modes, 60, 5)
+    assert not torch.allclose(out["traj"][:, 0], out["traj"][:, 1])  # modes differ
+    with pytest.raises(RuntimeError, match="use_ode=False"):
+        dec.rollout(_state0())
+
+
+def test_ode_decoder_needs_rollout_and_backprops_into_ode():
+    cfg, C = _ctx()
+    dec = CausalODEDecoder(cfg)
+    with pytest.raises(ValueError, match="rollout"):
+        dec(C)
+    out = dec(C.requires_grad_(True), dec.rollout(_state0()))
+    (out["traj"].square().mean() + out["logits"].square().mean()).backward()
+    assert C.grad is not None and C.grad.abs().sum() > 0
+    ode_grad = sum(float(p.grad.abs().sum()) for p in dec.ode.parameters())
+    assert ode_grad > 0
+    for name, p in dec.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
