@@ -105,7 +105,7 @@ def _finite_at_valid(a: np.ndarray, valid: np.ndarray, ctx: _Ctx, key_path: str)
     bad = ~finite & valid
     if bad.any():
         step = int(np.argmax(bad))
-        raise ctx.error(key_path, f"non-finite value {a[step]} at valid step {step}")
+        raise ctx.error(key_path, f"non-finite value at valid step {step} (of {len(a)})")
     if not finite.all():
         a = a.copy()
         a[~finite] = 0.0
