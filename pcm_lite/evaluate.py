@@ -1,6 +1,6 @@
 """Evaluation: the four UniTraj metrics of any checkpoint or baseline on any ScenarioNet folder.
 
-Introduced in ``notebooks/08_evaluation.ipynb``.
+Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
 
 A *predictor* is anything with ``forward(batch) -> {'traj': (B, m, 60, >=2), 'logits': (B, m)}``: a trained
 PCM / Wayformer-lite (evaluated in eval mode, so only the original branch runs -- the intervened branch is
@@ -105,14 +105,16 @@ def evaluate(
     batch_size: int = 64,
     threads: int | None = None,
     dataset=None,
+    verbose: bool = False,
 ) -> dict:
     """The four metrics of ``predictor`` on ``folders`` (ScenarioNet databases), per sample and per
     city/dataset.
 
     ``cfg.features`` decides how samples are cut (use the checkpoint's config for a trained model). Returns
     ``{'per_sample': {metric: array}, 'meta': [...], 'groups': {group: {metric: float, 'n': int}}, 'n': N,
-    'skipped': {reason: count}}``. A ready ``dataset`` may be passed instead of re-reading ``folders``.
-    Introduced in ``notebooks/08_evaluation.ipynb``.
+    'skipped': {reason: count}}``. A ready ``dataset`` may be passed instead of re-reading ``folders``;
+    ``verbose`` prints the dataset's one-line report (samples, skips).
+    Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
     from pcm_lite.dataset import ScenarioDataset, make_loader
     from pcm_lite.metrics import aggregate
@@ -123,7 +125,7 @@ def evaluate(
     cfg = cfg or get_config("lite")
     if dataset is None:
         folders = [folders] if isinstance(folders, (str, Path)) else list(folders)
-        dataset = ScenarioDataset([Path(f) for f in folders], cfg.features)
+        dataset = ScenarioDataset([Path(f) for f in folders], cfg.features, verbose=verbose)
     loader = make_loader(dataset, batch_size=batch_size, shuffle=False)
     per, metas = score_loader(predictor, loader)
     groups = [group_of(m) for m in metas]

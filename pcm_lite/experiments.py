@@ -1,7 +1,8 @@
 """The paper's experiments at laptop scale: zero-shot protocol, ablations, sensitivities, latency,
 ``reproduce``.
 
-Introduced in ``notebooks/08_evaluation.ipynb`` (the zero-shot table) and ``notebooks/09_experiments.ipynb``.
+Introduced in ``notebooks/08_zero_shot_eval.ipynb`` (the zero-shot table) and
+``notebooks/09_ablations.ipynb``.
 
 **Zero-shot protocol** (paper Section IV, Tables I-II): train on the *source* city only (its validation split
 is carved out of its own training scenarios), then evaluate on the test set of every *unseen* city and on the
@@ -59,7 +60,7 @@ class Plan:
 
     ``data``: ``"sample"`` uses the bundled ``data/sample/<city>/{train,test}``; ``"generate"`` makes
     ``n_train`` / ``n_test`` scenarios per city with :func:`pcm_lite.synthetic.make_dataset`, cached under
-    :func:`pcm_lite.paths.cache_dir` (never committed). Introduced in ``notebooks/09_experiments.ipynb``.
+    :func:`pcm_lite.paths.cache_dir` (never committed). Introduced in ``notebooks/09_ablations.ipynb``.
     """
 
     name: str = "quick"
@@ -172,7 +173,7 @@ def _has_db(folder: Path) -> bool:
 def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str, Path]]:
     """``{city: {'train': folder, 'test': folder}}`` for the plan (generating and caching when asked).
 
-    Introduced in ``notebooks/09_experiments.ipynb``.
+    Introduced in ``notebooks/09_ablations.ipynb``.
     """
     from pcm_lite import paths
 
@@ -323,7 +324,7 @@ def run_spec(spec: dict) -> dict:
 class RunRegistry:
     """Collects the distinct training runs an experiment needs, then runs them (sequentially or ``jobs`` at
     once, each single-threaded) and hands back records by request. Introduced in
-    ``notebooks/09_experiments.ipynb``."""
+    ``notebooks/09_ablations.ipynb``."""
 
     def __init__(
         self,
@@ -430,7 +431,7 @@ def zero_shot_tables(results: dict[str, dict[int, dict[str, dict]]], source: str
 
     ``main``: rows = methods, columns = the four metrics averaged over the unseen cities (mean ± std over
     seeds), like the paper's Tables I-II. ``cities``: minFDE6 per city (source marked ``(in-domain)``).
-    ``gap``: in-domain vs unseen minFDE6 per method. Introduced in ``notebooks/08_evaluation.ipynb``.
+    ``gap``: in-domain vs unseen minFDE6 per method. Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
     summ = {name: summarize_method(per_seed, source) for name, per_seed in results.items()}
     main, cities, gap = [], [], []
@@ -509,7 +510,7 @@ def reproduce(
     """Run every experiment of the plan and write tables, figures and ``SUMMARY.md`` to ``out_dir``.
 
     ``skip`` may name ``ablation``, ``k``, ``lambda``, ``latency``, ``figures``. Returns a dict of the
-    headline numbers, the wall times and the written files. Introduced in ``notebooks/09_experiments.ipynb``.
+    headline numbers, the wall times and the written files. Introduced in ``notebooks/09_ablations.ipynb``.
     """
     from pcm_lite import paths
 
@@ -530,7 +531,7 @@ def reproduce(
     if source not in data:
         raise ValueError(f"source city {source!r} has no data; cities: {sorted(data)}")
     walls["data"] = time.perf_counter() - t
-    _warm_cache(plan, data)  # featurise once in this process (workers then read the cache)
+    counts = _warm_cache(plan, data)  # featurise once in this process (workers then read the cache)
     walls["features"] = time.perf_counter() - t - walls["data"]
 
     reg = RunRegistry(plan, data, source, out_dir, jobs=jobs, progress=progress)
@@ -555,6 +556,9 @@ def reproduce(
     )
     n_requests = sum(len(v) for d in (zs_keys, abl_keys, k_keys, lam_keys) for v in d.values())
     if progress:
+        for city, c in counts.items():
+            print(f"  {city}: train {c['train']['samples']} samples / {c['train']['scenarios']} scenarios, "
+                  f"test {c['test']['samples']} / {c['test']['scenarios']}", flush=True)
         print(
             f"reproduce [{plan.label()}]: source {source}, {len(data)} cities, {len(reg.specs)} distinct "
             f"training runs for {n_requests} table cells (shared where the config is identical)",
@@ -693,7 +697,7 @@ def reproduce(
         walls["qualitative figure"] = time.perf_counter() - t
 
     walls["total"] = time.perf_counter() - t_start
-    summary = write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir)
+    summary = write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir, counts)
     return {
         "headline": headline,
         "walls": walls,
@@ -705,13 +709,19 @@ def reproduce(
     }
 
 
-def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> None:
+def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[str, dict]]:
+    """Featurise every folder once (workers then read the cache); return sample / scenario counts."""
     from pcm_lite.dataset import ScenarioDataset
 
     cfg = plan.base_config()
-    for d in data.values():
+    counts: dict[str, dict[str, dict]] = {}
+    for city, d in data.items():
+        counts[city] = {}
         for split in ("train", "test"):
-            ScenarioDataset([d[split]], cfg.features)
+            ds = ScenarioDataset([d[split]], cfg.features, verbose=False)
+            counts[city][split] = {"samples": len(ds), "scenarios": ds.num_scenarios,
+                                   "skipped": sum(ds.skipped.values())}
+    return counts
 
 
 def _headline(summary: dict) -> dict:
@@ -759,7 +769,7 @@ def qualitative_figure(
     CTRV against the ground truth, drawn in the target's frame over the batch's map polylines.
 
     Scenes are chosen deterministically: per unseen city, the samples whose ground truth turns the most
-    (largest lateral end displacement), one per scenario. Introduced in ``notebooks/08_evaluation.ipynb``.
+    (largest lateral end displacement), one per scenario. Introduced in ``notebooks/08_zero_shot_eval.ipynb``.
     """
     import torch
 
@@ -773,7 +783,7 @@ def qualitative_figure(
     picks = []
     per_city = max(1, math.ceil(n_scenes / max(1, len(test_sets))))
     for folder in test_sets.values():
-        ds = ScenarioDataset([folder], cfg.features)
+        ds = ScenarioDataset([folder], cfg.features, verbose=False)
         cands = []
         for i in range(len(ds)):
             s = ds[i]
@@ -802,7 +812,7 @@ def qualitative_figure(
     return viz_results.plot_predictions(batch, preds, path)
 
 
-def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir) -> Path:
+def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir, counts=None) -> Path:
     """``SUMMARY.md``: the command, the plan, wall times, every table, the bar check and the figures."""
     lines = [f"# pcm-lite reproduction ({plan.name})", ""]
     cmd = (
@@ -818,8 +828,11 @@ def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fi
         f"(reused from an earlier run: {sum(1 for r in reg.records.values() if r.get('reused'))})",
         f"- machine: {platform.platform()}, python {platform.python_version()}",
         "- wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items()),
-        "",
     ]
+    for city, c in (counts or {}).items():
+        lines.append(f"- data {city}: train {c['train']['samples']} samples from {c['train']['scenarios']} "
+                     f"scenarios, test {c['test']['samples']} from {c['test']['scenarios']}")
+    lines.append("")
     if plan.name != "full":
         lines += [
             f"> **{plan.name.upper()} RUN** -- fewer epochs / seeds / sweep points than the full "

@@ -105,7 +105,7 @@ def _collate_default():
     return collate
 
 
-def as_dataset(data, cfg: Config):
+def as_dataset(data, cfg: Config, verbose: bool = True):
     """A ScenarioNet folder, a list of folders, or an already built ``Dataset`` -> a ``Dataset`` of sample
     dicts."""
     if data is None:
@@ -115,7 +115,7 @@ def as_dataset(data, cfg: Config):
     if isinstance(data, (list, tuple)) and all(isinstance(x, (str, Path)) for x in data):
         from pcm_lite.dataset import ScenarioDataset
 
-        return ScenarioDataset([Path(x) for x in data], cfg.features)
+        return ScenarioDataset([Path(x) for x in data], cfg.features, verbose=verbose)
     return data
 
 
@@ -124,6 +124,9 @@ def sample_meta(dataset, collate_fn: Callable | None = None) -> list[dict]:
 
     Uses a sample's ``'meta'`` entry when it has one, else collates the single sample.
     """
+    known = getattr(dataset, "meta", None)
+    if isinstance(known, list) and len(known) == len(dataset):
+        return [dict(m) for m in known]
     collate_fn = collate_fn or _collate_default()
     metas = []
     for i in range(len(dataset)):
@@ -328,11 +331,11 @@ def train(
             raise ValueError(f"cannot resume from {resume}: the config differs: " + "; ".join(diff))
 
     # ---- data ----------------------------------------------------------------------------------------------
-    train_ds = as_dataset(train_folders, cfg)
+    train_ds = as_dataset(train_folders, cfg, verbose=progress)
     if len(train_ds) == 0:
         raise ValueError(f"no training samples in {train_folders}")
     if val_folders is not None:
-        val_ds = as_dataset(val_folders, cfg)
+        val_ds = as_dataset(val_folders, cfg, verbose=progress)
         train_idx, val_idx = list(range(len(train_ds))), list(range(len(val_ds)))
     else:
         val_ds = train_ds

@@ -1,7 +1,7 @@
 """Figures of the experiments: loss curves, zero-shot bars, ablation, k / lambda sensitivity, latency, and the
 qualitative prediction-on-map figure in the spirit of the paper's Fig. 3.
 
-Introduced in ``notebooks/08_evaluation.ipynb`` and ``notebooks/09_experiments.ipynb``. Every function draws
+Introduced in ``notebooks/08_zero_shot_eval.ipynb`` and ``notebooks/09_ablations.ipynb``. Every function draws
 into a new figure, saves it to ``path`` (PNG) when given, closes it and returns the path (or the figure).
 """
 

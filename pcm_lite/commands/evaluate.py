@@ -1,6 +1,6 @@
 """``pcm-lite evaluate``: the four metrics of a checkpoint or a baseline on ScenarioNet folders.
 
-Introduced in ``notebooks/08_evaluation.ipynb``. Example::
+Introduced in ``notebooks/08_zero_shot_eval.ipynb``. Example::
 
     pcm-lite evaluate --checkpoint runs/pcm/best.pt --data data/sample/*/test --out results/eval
     pcm-lite evaluate --baseline ctrv --data /path/to/scenarionet_db --out results/eval
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
         if not (f / "dataset_summary.pkl").is_file():
             raise SystemExit(f"pcm-lite evaluate: {f} is not a ScenarioNet database (no dataset_summary.pkl)")
     predictor, cfg, name = load_predictor(args.checkpoint, args.baseline, preset=args.config)
-    res = evaluate(predictor, folders, cfg, batch_size=args.batch_size)
+    res = evaluate(predictor, folders, cfg, batch_size=args.batch_size, verbose=True)
     out = Path(args.out) if args.out else paths.results_dir() / "eval"
     files = write_evaluation(res, out, args.name or name)
     print(metrics_table(res["groups"], args.name or name))

@@ -1,0 +1,107 @@
+"""Tests of pcm_lite.evaluate and ``pcm-lite evaluate``: baselines and checkpoints on ScenarioNet folders."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from pcm_lite.config import Config, FeatureConfig, ModelConfig, TrainConfig
+from pcm_lite.evaluate import METRICS, csv_table, evaluate, fmt, make_baseline, markdown_table, metrics_table
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path, monkeypatch):
+    """Feature caches of these tests go to a temporary folder, not the repo's .cache."""
+    monkeypatch.setenv("PCM_LITE_CACHE", str(tmp_path / "cache"))
+
+
+def tiny_cfg() -> Config:
+    """Small sizes, for speed."""
+    return Config(
+        features=FeatureConfig(max_agents=4, max_polylines=8, polyline_points=4),
+        model=ModelConfig(d=16, num_heads=2, num_latents=4, enc_self_layers=1, dec_layers=1, ode_hidden=16,
+                          ode_layers=2),
+        train=TrainConfig(epochs=1, batch_size=4, val_fraction=0.34),
+        name="tiny",
+    )
+
+
+def test_constant_velocity_is_exact_on_constant_velocity_tracks(tiny_db):
+    """The tiny scenarios' vehicles drive at constant velocity: CV must hit them (and CTRV nearly)."""
+    cfg = tiny_cfg()
+    res = evaluate(make_baseline("cv"), [tiny_db], cfg)
+    assert res["n"] > 0 and set(res["groups"]) == {"all", "testville"}
+    row = res["groups"]["all"]
+    assert set(METRICS) <= set(row) and row["n"] == res["n"]
+    assert row["minADE6"] < 0.05 and row["minFDE6"] < 0.1 and row["miss_rate"] == 0.0
+    assert row["brier_minFDE"] >= row["minFDE6"]  # + (1 - p)^2
+    assert len(res["per_sample"]["minFDE6"]) == res["n"] == len(res["meta"])
+    ctrv = evaluate(make_baseline("ctrv"), [tiny_db], cfg)["groups"]["all"]
+    assert ctrv["minFDE6"] < 0.5
+
+
+def test_markdown_and_csv_tables():
+    rows = [{"method": "A", "minFDE6": (1.23456, 0.1), "miss_rate": 0.5}, {"method": "B", "minFDE6": 2.0}]
+    cols = [("method", "Method"), ("minFDE6", "minFDE6"), ("miss_rate", "Miss Rate")]
+    md = markdown_table(rows, cols)
+    lines = md.strip().splitlines()
+    assert lines[0] == "| Method | minFDE6 | Miss Rate |" and len(lines) == 4
+    assert "1.235 ± 0.100" in lines[2] and "| – |" in lines[3]
+    csv = csv_table(rows, cols).splitlines()
+    assert csv[0] == "method,minFDE6,minFDE6_std,miss_rate" and csv[1].startswith("A,1.23456,0.1,0.5")
+    assert fmt(float("nan")) == "–" and fmt(3) == "3"
+    table = metrics_table({"all": {k: 1.0 for k in METRICS} | {"n": 3}, "x": {k: 2.0 for k in METRICS}})
+    assert table.index("| x |") < table.index("| all |")
+
+
+def test_evaluate_checkpoint_uses_eval_mode_and_cli_writes_files(tiny_db, tmp_path, capsys):
+    from pcm_lite.cli import main
+    from pcm_lite.train import load_checkpoint, train
+
+    res = train(tiny_cfg(), [tiny_db], out_dir=tmp_path / "run", max_steps=2, threads=1, progress=False)
+    model, cfg, _ = load_checkpoint(res["best"])
+    model.train()
+    calls = []
+    orig = model.forward
+
+    def spy(batch, *a, **kw):
+        calls.append(model.training)
+        return orig(batch, *a, **kw)
+
+    model.forward = spy
+    out = evaluate(model, [tiny_db], cfg)
+    assert calls and not any(calls) and model.training  # evaluated in eval mode, mode restored
+    assert all(math.isfinite(out["groups"]["all"][k]) for k in METRICS)
+
+    ev = str(tmp_path / "ev")
+    assert main(["evaluate", "--checkpoint", res["best"], "--data", str(tiny_db), "--out", ev,
+                 "--name", "pcm_tiny"]) == 0
+    js = json.loads((tmp_path / "ev" / "pcm_tiny.json").read_text())
+    assert js["n"] > 0 and set(METRICS) <= set(js["groups"]["all"])
+    md = (tmp_path / "ev" / "pcm_tiny.md").read_text()
+    assert "brier-minFDE" in md and "| testville |" in md
+    assert main(["evaluate", "--baseline", "ctrv", "--data", str(tiny_db), "--out", ev]) == 0
+    assert (tmp_path / "ev" / "ctrv.md").is_file() and "minFDE6" in capsys.readouterr().out
+
+
+def test_evaluate_rejects_a_folder_that_is_not_a_database(tmp_path):
+    from pcm_lite.cli import main
+
+    with pytest.raises(SystemExit, match="dataset_summary.pkl"):
+        main(["evaluate", "--baseline", "cv", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
+
+
+@pytest.mark.real
+def test_baselines_on_real_waymo_data(real_dir):
+    folders = sorted(p for p in real_dir.rglob("dataset_summary.pkl"))
+    if not folders:
+        pytest.skip(f"no ScenarioNet database under {real_dir}")
+    res = evaluate(make_baseline("ctrv"), [folders[0].parent], Config())
+    if res["n"] == 0:
+        pytest.skip("no predictable targets in the real sample")
+    row = res["groups"]["all"]
+    assert all(math.isfinite(row[k]) for k in METRICS) and 0.0 <= row["miss_rate"] <= 1.0
+    assert row["minADE6"] < row["minFDE6"] < 100.0  # physics errors grow with the horizon; sane magnitudes
+    assert row["brier_minFDE"] >= row["minFDE6"] and row["n"] == res["n"]
