@@ -557,8 +557,11 @@ def reproduce(
     n_requests = sum(len(v) for d in (zs_keys, abl_keys, k_keys, lam_keys) for v in d.values())
     if progress:
         for city, c in counts.items():
-            print(f"  {city}: train {c['train']['samples']} samples / {c['train']['scenarios']} scenarios, "
-                  f"test {c['test']['samples']} / {c['test']['scenarios']}", flush=True)
+            print(
+                f"  {city}: train {c['train']['samples']} samples / {c['train']['scenarios']} scenarios, "
+                f"test {c['test']['samples']} / {c['test']['scenarios']}",
+                flush=True,
+            )
         print(
             f"reproduce [{plan.label()}]: source {source}, {len(data)} cities, {len(reg.specs)} distinct "
             f"training runs for {n_requests} table cells (shared where the config is identical)",
@@ -672,7 +675,12 @@ def reproduce(
         rows = latency_rows(plan)
         written["latency"] = write_table(
             rows,
-            [("method", "Method"), ("ms", "latency (ms, batch 1)"), ("params", "parameters")],
+            [
+                ("method", "Method"),
+                ("ms", "median (ms, batch 1)"),
+                ("p90", "p90 (ms)"),
+                ("params", "parameters"),
+            ],
             out_dir,
             "latency",
             f"Inference latency (Table V), batch 1, CPU {platform.processor() or platform.machine()}",
@@ -719,8 +727,11 @@ def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[
         counts[city] = {}
         for split in ("train", "test"):
             ds = ScenarioDataset([d[split]], cfg.features, verbose=False)
-            counts[city][split] = {"samples": len(ds), "scenarios": ds.num_scenarios,
-                                   "skipped": sum(ds.skipped.values())}
+            counts[city][split] = {
+                "samples": len(ds),
+                "scenarios": ds.num_scenarios,
+                "skipped": sum(ds.skipped.values()),
+            }
     return counts
 
 
@@ -740,25 +751,47 @@ def _headline(summary: dict) -> dict:
 
 
 def latency_rows(plan: Plan) -> list[dict]:
-    """Table V rows: median batch-1 latency (ms) and parameter count of every model, physics baselines too."""
-    from pcm_lite.bench import latency as bench_latency
+    """Table V rows: median batch-1 latency (ms, p90 next to it) and parameters of every model, at the plan's
+    sizes, plus PCM / Wayformer-lite at the paper's sizes, and the physics baselines.
+
+    Uses :func:`pcm_lite.bench.latency.time_call` on a batch of one from :func:`pcm_lite.testing.random_batch`
+    (latency does not depend on the weights for fixed-step solvers; dopri5's NFE does). The w/o-disentangle
+    variant costs the same as PCM at inference: the intervened branch only runs while training.
+    """
+    import torch
+
+    from pcm_lite.bench.latency import time_call
     from pcm_lite.evaluate import make_baseline
     from pcm_lite.model import build_model, count_parameters
+    from pcm_lite.testing import random_batch
 
     cfg = plan.base_config()
+    paper = get_config("paper")
+    cases = [
+        ("PCM-lite", "pcm", cfg),
+        ("Wayformer-lite", "wayformer", cfg),
+        ("PCM w/o ODE", "pcm_no_ode", cfg),
+        ("PCM w/o disentangle", "pcm_no_dis", cfg),
+        ("PCM (paper sizes, dopri5)", "pcm", paper),
+        ("Wayformer (paper sizes)", "wayformer", paper),
+    ]
     rows = []
-    models = {
-        "PCM-lite": build_model("pcm", cfg),
-        "Wayformer-lite": build_model("wayformer", cfg),
-        "PCM w/o ODE": build_model("pcm_no_ode", cfg),
-        "PCM w/o disentangle": build_model("pcm_no_dis", cfg),
-    }
-    for name, model in models.items():
-        ms = bench_latency.measure_latency(model, cfg, repeats=plan.latency_repeats)
-        rows.append({"method": name, "ms": ms, "params": count_parameters(model)})
+    for name, variant, c in cases:
+        torch.manual_seed(0)
+        model = build_model(variant, c).eval()
+        batch = random_batch(c.features, 1, torch.Generator().manual_seed(0))
+        reps = plan.latency_repeats if c is cfg else max(2, plan.latency_repeats // 4)
+        with torch.inference_mode():
+            st = time_call(lambda m=model, b=batch: m(b), reps, 2)
+        rows.append(
+            {"method": name, "ms": st["median_ms"], "p90": st["p90_ms"], "params": count_parameters(model)}
+        )
+    batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
     for name, b in PHYSICS.items():
-        ms = bench_latency.measure_latency(make_baseline(b), cfg, repeats=plan.latency_repeats)
-        rows.append({"method": name, "ms": ms, "params": 0})
+        base = make_baseline(b)
+        with torch.inference_mode():
+            st = time_call(lambda m=base, x=batch: m(x), plan.latency_repeats, 2)
+        rows.append({"method": name, "ms": st["median_ms"], "p90": st["p90_ms"], "params": 0})
     return rows
 
 
@@ -830,8 +863,10 @@ def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fi
         "- wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items()),
     ]
     for city, c in (counts or {}).items():
-        lines.append(f"- data {city}: train {c['train']['samples']} samples from {c['train']['scenarios']} "
-                     f"scenarios, test {c['test']['samples']} from {c['test']['scenarios']}")
+        lines.append(
+            f"- data {city}: train {c['train']['samples']} samples from {c['train']['scenarios']} "
+            f"scenarios, test {c['test']['samples']} from {c['test']['scenarios']}"
+        )
     lines.append("")
     if plan.name != "full":
         lines += [
