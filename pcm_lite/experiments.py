@@ -73,7 +73,8 @@ class Plan:
     max_steps: int | None = None
     source: str | None = None  #: None -> the first preset of pcm_lite.synthetic.CITIES that has data
     cities: list[str] | None = None  #: None -> every city found
-    data: str = "sample"
+    data: str = "sample"  #: "sample", "generate" or "folders" (then ``folders`` names them)
+    folders: dict | None = None  #: {city or dataset: {"train": folder, "test": folder}} for data="folders"
     n_train: int = 0
     n_test: int = 0
     data_seed: int = 1000
@@ -82,6 +83,7 @@ class Plan:
     feature_overrides: dict = field(default_factory=dict)
     train_overrides: dict = field(default_factory=dict)
     latency_repeats: int = 20
+    latency_paper: bool = True  #: also time PCM / Wayformer at the paper's sizes
     figure_scenes: int = 4
     threads: int | None = None
 
@@ -98,16 +100,12 @@ class Plan:
 
     def label(self) -> str:
         """A one-line description for tables and the summary."""
-        return (
-            f"{self.name}: preset {self.preset}, {self.epochs} epochs"
-            + (f" (max {self.max_steps} steps)" if self.max_steps else "")
-            + f", seeds {self.seeds}, data {self.data}"
-            + (
-                f" ({self.n_train} train / {self.n_test} test scenarios per city)"
-                if self.data != "sample"
-                else " (bundled data/sample)"
-            )
-        )
+        data = {"sample": "bundled data/sample",
+                "generate": f"generated, {self.n_train} train / {self.n_test} test scenarios per city",
+                "folders": f"folders {sorted(self.folders or {})}"}.get(self.data, self.data)
+        steps = f" (max {self.max_steps} steps)" if self.max_steps else ""
+        return (f"{self.name}: preset {self.preset}, {self.epochs} epochs{steps}, seeds {self.seeds}, "
+                f"data {data}")
 
 
 def quick_plan() -> Plan:
@@ -156,6 +154,7 @@ def tiny_plan() -> Plan:
         feature_overrides=dict(max_agents=4, max_polylines=8, polyline_points=4),
         train_overrides=dict(batch_size=8, val_fraction=0.34),
         latency_repeats=2,
+        latency_paper=False,
         figure_scenes=2,
     )
 
@@ -192,8 +191,19 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
                 "create them with `pcm-lite make-data` or use a plan with data='generate'"
             )
         return {c: {"train": root / c / "train", "test": root / c / "test"} for c in cities}
+    if plan.data == "folders":
+        if not plan.folders:
+            raise ValueError("Plan.data = 'folders' needs Plan.folders = {name: {'train': ..., 'test': ...}}")
+        out = {}
+        for name, d in plan.folders.items():
+            for split in ("train", "test"):
+                if not _has_db(Path(d[split])):
+                    raise FileNotFoundError(f"{d[split]}: not a ScenarioNet database ({name} {split}: no "
+                                            "dataset_summary.pkl)")
+            out[name] = {"train": Path(d["train"]), "test": Path(d["test"])}
+        return out
     if plan.data != "generate":
-        raise ValueError(f"Plan.data must be 'sample' or 'generate', got {plan.data!r}")
+        raise ValueError(f"Plan.data must be 'sample', 'generate' or 'folders', got {plan.data!r}")
     from pcm_lite.synthetic import CITIES, make_dataset
 
     cities = plan.cities or list(CITIES)
@@ -464,10 +474,10 @@ def write_table(
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / f"{name}.md"
     csv = out_dir / f"{name}.csv"
-    body = f"### {title}\n\n" + markdown_table(rows, columns) + (f"\n{note}\n" if note else "")
-    md.write_text(body)
+    table = f"### {title}\n\n" + markdown_table(rows, columns)
+    md.write_text(table + (f"\n{note}\n" if note else ""))
     csv.write_text(csv_table(rows, columns))
-    return {"markdown": md, "csv": csv, "text": body}
+    return {"markdown": md, "csv": csv, "text": table, "note": note}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -772,9 +782,10 @@ def latency_rows(plan: Plan) -> list[dict]:
         ("Wayformer-lite", "wayformer", cfg),
         ("PCM w/o ODE", "pcm_no_ode", cfg),
         ("PCM w/o disentangle", "pcm_no_dis", cfg),
-        ("PCM (paper sizes, dopri5)", "pcm", paper),
-        ("Wayformer (paper sizes)", "wayformer", paper),
     ]
+    if plan.latency_paper:
+        cases += [("PCM (paper sizes, dopri5)", "pcm", paper),
+                  ("Wayformer (paper sizes)", "wayformer", paper)]
     rows = []
     for name, variant, c in cases:
         torch.manual_seed(0)
@@ -886,7 +897,8 @@ def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fi
         "",
     ]
     for v in written.values():
-        lines += [v["text"], ""]
+        note = v.get("note", "")
+        lines += [v["text"], *([note] if note and not note.startswith("**") else []), ""]
     figs = sorted(p.name for p in fig_dir.glob("*.png"))
     rel = _rel(fig_dir, out_dir)
     lines += ["## Figures", ""] + [f"![{f}]({rel}/{f})" for f in figs] + [""]
@@ -904,7 +916,7 @@ def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fi
                 },
             },
             indent=1,
-            default=float,
+            default=str,
         )
     )
     return path

@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="output folder (default results/, or results/quick)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds of the zero-shot table")
+    parser.add_argument("--data-root", default=None,
+                        help="use ROOT/<name>/{train,test} ScenarioNet databases (e.g. real converted data) "
+                        "instead of the bundled cities")
     parser.add_argument("--source", default=None, help="training city (default: the first preset)")
     parser.add_argument("--epochs", type=int, default=None, help="override the plan's epochs")
     parser.add_argument(
@@ -60,6 +63,13 @@ def run(args: argparse.Namespace) -> int:
         plan.sweep_seeds = [s for s in plan.sweep_seeds if s in plan.seeds] or plan.seeds[:1]
     if args.source:
         plan.source = args.source
+    if args.data_root:
+        root = Path(args.data_root)
+        names = sorted(p.name for p in root.iterdir() if (p / "train").is_dir() and (p / "test").is_dir())
+        if not names:
+            raise SystemExit(f"pcm-lite reproduce: no <name>/train and <name>/test folders under {root}")
+        plan.data, plan.folders = "folders", {n: {"train": root / n / "train", "test": root / n / "test"}
+                                              for n in names}
     if args.epochs:
         plan.epochs = args.epochs
     plan.threads = args.threads
