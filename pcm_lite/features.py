@@ -298,12 +298,15 @@ class PreparedScenario:
     type_onehot: np.ndarray  #: (N, 4) over :data:`pcm_lite.scenario.AGENT_TYPES`
     is_ego: np.ndarray  #: (N,) float
     pad_left: int
-    map_pts: np.ndarray  #: (K, L, 2) resampled polyline pieces
-    map_dir: np.ndarray  #: (K, L, 2) unit directions
+    map_ref: np.ndarray  #: (2,) world point the map arrays are relative to (float32 stays precise)
+    map_pts: np.ndarray  #: (K, L, 2) float32 resampled polyline pieces, relative to ``map_ref``
+    map_dir: np.ndarray  #: (K, L, 2) float32 unit directions
     map_valid: np.ndarray  #: (K, L) bool
-    map_onehot: np.ndarray  #: (K, len(MAP_TYPES)) float32
-    map_center: np.ndarray  #: (K, 2) mean of each piece's points
+    map_all_valid: bool  #: no invalid point at all (the common case: skip masking work)
+    map_static: np.ndarray  #: (K, L, len(MAP_TYPES)) float32 type one-hot, 0 at invalid points
+    map_center: np.ndarray  #: (K, 2) mean of each piece's points (relative to ``map_ref``)
     map_halfspan: np.ndarray  #: (K,) max distance of a point from the centre (for a cheap radius pre-filter)
+    map_finite: bool = True  #: every resampled map point is finite (else each sample's map is checked)
     _kin: dict = field(default_factory=dict)  #: (anchor, H) -> window (vel, acc), causal
 
 
@@ -350,14 +353,19 @@ def prepare_scenario(scenario: Scenario, cfg: FeatureConfig) -> PreparedScenario
                                             cfg.polyline_points)
     ftype = np.array([map_type_index(f.type) for f in feats], dtype=np.int64)  # (F,)
     mtype = ftype[owner] if len(owner) else np.zeros(0, dtype=np.int64)  # (K,)
-    monehot = np.eye(len(MAP_TYPES), dtype=np.float32)[mtype] if len(mtype) else np.zeros((0, len(MAP_TYPES)))
-    center = pts.mean(axis=1) if len(pts) else np.zeros((0, 2))
-    halfspan = np.linalg.norm(pts - center[:, None], axis=-1).max(axis=1) if len(pts) else np.zeros(0)
+    monehot = np.eye(len(MAP_TYPES), dtype=np.float32)[mtype]  # (K, len(MAP_TYPES))
+    ref = pts.reshape(-1, 2).mean(axis=0) if len(pts) else np.zeros(2)  # (2,) keeps float32 precise
+    local = (pts - ref).astype(np.float32)  # (K, L, 2)
+    center = local.mean(axis=1, dtype=np.float64) if len(pts) else np.zeros((0, 2))  # (K, 2)
+    halfspan = (np.linalg.norm(local - center[:, None], axis=-1).max(axis=1) + 1e-3 if len(pts)
+                else np.zeros(0))  # (K,) (+1 mm for float32 rounding)
     return PreparedScenario(
         scenario=scenario, track_ids=ids, index={t: i for i, t in enumerate(ids)}, pos=pos, heading=heading,
         vel_rec=vel, use_fd=use_fd, valid=valid, length=length, width=width, type_onehot=onehot,
-        is_ego=is_ego, pad_left=pl, map_pts=pts, map_dir=_directions(pts), map_valid=mvalid,
-        map_onehot=monehot, map_center=center, map_halfspan=halfspan,
+        is_ego=is_ego, pad_left=pl, map_ref=ref, map_pts=local, map_dir=_directions(pts).astype(np.float32),
+        map_valid=mvalid, map_all_valid=bool(mvalid.all()),
+        map_static=monehot[:, None, :] * mvalid[..., None], map_center=center, map_halfspan=halfspan,
+        map_finite=bool(np.isfinite(pts).all()),
     )
 
 
@@ -459,11 +467,21 @@ def featurize_prepared(prep: PreparedScenario, track_id: str, anchor: int, cfg: 
     map_arr = np.zeros((P, L, F_M), dtype=np.float32)
     map_mask = np.zeros((P, L), dtype=bool)
     if len(prep.map_pts):
-        rc = prep.map_center - origin  # (K, 2)
-        # cheap pre-filter: a piece's nearest point is >= |centre| - half span away
-        near = np.flatnonzero(np.hypot(rc[:, 0], rc[:, 1]) - prep.map_halfspan <= cfg.map_radius)
-        diff = prep.map_pts[near] - origin  # (k, L, 2)
-        dp2 = np.where(prep.map_valid[near], diff[..., 0] ** 2 + diff[..., 1] ** 2, np.inf)  # (k, L)
+        o = origin - prep.map_ref  # (2,) the target in the map's local coordinates
+        rc = prep.map_center - o  # (K, 2)
+        dc = np.hypot(rc[:, 0], rc[:, 1])  # (K,)
+        # bounds on a piece's nearest-point distance: |centre| -/+ its half span
+        lower = dc - prep.map_halfspan
+        cand = lower <= cfg.map_radius
+        if cand.sum() > P:  # the P-th smallest upper bound caps the P-th smallest exact distance
+            cap = np.partition((dc + prep.map_halfspan)[cand], P - 1)[P - 1]
+            cand = lower <= min(cap, cfg.map_radius)
+        near = np.flatnonzero(cand)
+        diff = prep.map_pts[near] - o.astype(np.float32)  # (k, L, 2) float32
+        dx, dy = diff[..., 0], diff[..., 1]
+        dp2 = dx * dx + dy * dy  # (k, L)
+        if not prep.map_all_valid:
+            dp2 = np.where(prep.map_valid[near], dp2, np.inf)
         dmin = dp2.min(axis=1)  # (k,)
         keep = np.flatnonzero(dmin <= cfg.map_radius**2)
         if len(keep) > P:
@@ -472,11 +490,16 @@ def featurize_prepared(prep: PreparedScenario, track_id: str, anchor: int, cfg: 
         near = near[keep]
         k = len(near)
         mp = map_arr[:k]  # (k, L, F_M) view
-        mp[..., 0:2] = _rotate(diff[keep], c, s)
-        mp[..., 2:4] = _rotate(prep.map_dir[near], c, s)
-        mp[..., 4:] = prep.map_onehot[near][:, None, :]
-        mm = prep.map_valid[near]
-        mp *= mm[..., None]
+        dx, dy = dx[keep], dy[keep]  # (k, L)
+        mp[..., 0] = c * dx + s * dy  # rotate by -theta0 into the target's frame
+        mp[..., 1] = c * dy - s * dx
+        dirs = prep.map_dir[near]  # (k, L, 2)
+        mp[..., 2] = c * dirs[..., 0] + s * dirs[..., 1]
+        mp[..., 3] = c * dirs[..., 1] - s * dirs[..., 0]
+        mp[..., 4:] = prep.map_static[near]
+        mm = prep.map_valid[near]  # (k, L)
+        if not prep.map_all_valid:
+            mp[~mm] = 0.0
         map_mask[:k] = mm
 
     # --- future and initial state
@@ -485,8 +508,8 @@ def featurize_prepared(prep: PreparedScenario, track_id: str, anchor: int, cfg: 
     v_local = _rotate(vel_w[r, -1], c, s)  # (2,)
     speed = float(np.hypot(v_local[0], v_local[1])) * (-1.0 if v_local[0] < 0 else 1.0)
     state0 = np.array([0.0, 0.0, 0.0, speed], dtype=np.float32)
-    if not (np.isfinite(agents).all() and np.isfinite(map_arr).all() and np.isfinite(target).all()
-            and np.isfinite(state0).all()):
+    if not (np.isfinite(agents).all() and np.isfinite(target).all() and np.isfinite(state0).all()
+            and (prep.map_finite or np.isfinite(map_arr).all())):
         raise SampleError("non_finite", f"{sc.source or sc.id}: track {tid} at step {anchor}")
     meta = {
         "scenario_id": sc.id, "track_id": tid, "dataset": sc.dataset, "city": sc.city, "source": sc.source,

@@ -1,0 +1,140 @@
+"""``pcm-lite bench data``: how fast the data layer is (goals from the issue next to each number).
+
+(a) synthetic scenarios generated per second (:func:`pcm_lite.synthetic.generate_scenario`, every city),
+goal >= 50/s; (b) samples featurised per second from canonical scenarios already in memory
+(:func:`pcm_lite.features.featurize_scenario`), lite and paper sizes, goal >= 500/s; (c) end to end: read +
+canonicalise + featurise over ``data/sample`` (and the real Waymo files when ``../shared`` is present).
+All numbers are single-process (one core); ``DataLoader`` workers or a second process scale them.
+Introduced in the appendix notebook (benchmarks).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from pcm_lite import features, paths
+from pcm_lite.config import FeatureConfig, paper
+
+GOAL_GENERATE = 50.0  #: scenarios per second
+GOAL_FEATURIZE = 500.0  #: samples per second
+
+
+def _best_rate(fn: Callable[[], int], repeats: int) -> tuple[float, int]:
+    """Run ``fn`` (returns an item count) ``repeats`` times; the best items/second and the item count."""
+    best, n = 0.0, 0
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        n = fn()
+        dt = time.perf_counter() - t0
+        best = max(best, n / dt if dt > 0 else float("inf"))
+    return best, n
+
+
+def _sample_folders() -> list:
+    """``data/sample/<city>/<split>`` folders that exist."""
+    root = paths.sample_dir()
+    return sorted(p for p in root.glob("*/*") if p.is_dir()) if root.is_dir() else []
+
+
+def _featurize_all(scenarios, cfg: FeatureConfig) -> int:
+    return sum(len(features.featurize_scenario(sc, cfg)[0]) for sc in scenarios)
+
+
+def _read_featurize(folders, cfg: FeatureConfig, limit: int) -> Callable[[], int]:
+    """A closure that reads + canonicalises + featurises up to ``limit`` scenarios per folder."""
+    from pcm_lite.scenarionet import canonicalize, read_dataset_summary, read_scenario, scenario_path
+
+    listing = []
+    for folder in folders:
+        _, files, mapping = read_dataset_summary(folder, check_file_existence=False)
+        listing.append((folder, mapping, files[:limit]))
+
+    def run() -> int:
+        n = 0
+        for folder, mapping, files in listing:
+            for name in files:
+                raw = read_scenario(folder, mapping, name)
+                sc = canonicalize(raw, source=str(scenario_path(folder, mapping, name)))
+                n += len(features.featurize_scenario(sc, cfg)[0])
+        return n
+
+    return run
+
+
+def run(args) -> dict:
+    """Measure and print the table; return ``{row key: items per second}`` (``None``: not measurable)."""
+    quick = bool(getattr(args, "quick", False))
+    repeats = getattr(args, "repeats", None) or (1 if quick else 3)
+    n_gen = 3 if quick else 10  # scenarios per city
+    lite, big = FeatureConfig(), paper().features
+    rows: list[tuple] = []  # (name, cfg, value, unit, goal, note)
+    results: dict[str, float | None] = {}
+
+    def add(key: str, name: str, cfg_name: str, value, unit: str, goal, note: str = "") -> None:
+        rows.append((name, cfg_name, value, unit, goal, note))
+        results[key] = value
+
+    scenarios = []
+    try:
+        from pcm_lite import synthetic
+        from pcm_lite.scenarionet import canonicalize
+
+        synthetic.CITIES, synthetic.generate_scenario  # noqa: B018 (not there until the generator lands)
+    except (ImportError, AttributeError) as e:
+        add("generate", "generate scenarios", "-", None, "scn/s", GOAL_GENERATE, f"n/a ({e})")
+    else:
+        for city in synthetic.CITIES:
+            raws: list = []
+
+            def gen(city=city, raws=raws) -> int:
+                raws[:] = [synthetic.generate_scenario(city, 0, i) for i in range(n_gen)]
+                return n_gen
+
+            rate, _ = _best_rate(gen, repeats)
+            add(f"generate/{city}", f"generate scenarios ({city})", "-", rate, "scn/s", GOAL_GENERATE)
+            scenarios.extend(canonicalize(r, source=f"synthetic:{city}") for r in raws)
+
+    for cfg_name, cfg in (("lite", lite), ("paper", big)):
+        if scenarios:
+            rate, n = _best_rate(lambda cfg=cfg: _featurize_all(scenarios, cfg), repeats)
+            add(f"featurize/{cfg_name}", "featurise (synthetic, in memory)", cfg_name, rate, "samples/s",
+                GOAL_FEATURIZE, f"{n} samples from {len(scenarios)} scenarios")
+        else:
+            add(f"featurize/{cfg_name}", "featurise (synthetic, in memory)", cfg_name, None, "samples/s",
+                GOAL_FEATURIZE, "n/a (no generator)")
+
+    real = paths.shared_real_dir()
+    if real is not None:
+        from pcm_lite.scenarionet import iter_scenarios
+
+        waymo = [sc for f in sorted(p for p in real.iterdir() if p.is_dir()) for sc in iter_scenarios(f)]
+        for cfg_name, cfg in (("lite", lite), ("paper", big)):
+            rate, n = _best_rate(lambda cfg=cfg: _featurize_all(waymo, cfg), repeats)
+            add(f"featurize_real/{cfg_name}", "featurise (real Waymo, in memory)", cfg_name, rate,
+                "samples/s", GOAL_FEATURIZE, f"{n} samples from {len(waymo)} scenarios")
+
+    folders = _sample_folders()
+    if folders:
+        fn = _read_featurize(folders, lite, limit=5 if quick else 50)
+        rate, n = _best_rate(fn, 1 if quick else 2)
+        add("end_to_end/sample", "read + canonicalise + featurise (data/sample)", "lite", rate, "samples/s",
+            GOAL_FEATURIZE, f"{n} samples from {len(folders)} folders")
+    else:
+        add("end_to_end/sample", "read + canonicalise + featurise (data/sample)", "lite", None, "samples/s",
+            GOAL_FEATURIZE, "n/a (data/sample is empty: run pcm-lite make-data)")
+    if real is not None:
+        fn = _read_featurize(sorted(p for p in real.iterdir() if p.is_dir()), lite, limit=50)
+        rate, n = _best_rate(fn, 1 if quick else 2)
+        add("end_to_end/real", "read + canonicalise + featurise (real Waymo)", "lite", rate, "samples/s",
+            GOAL_FEATURIZE, f"{n} samples")
+
+    print(f"pcm-lite bench data (single process, best of {repeats})")
+    w = max(len(r[0]) for r in rows)
+    print(f"{'measurement':<{w}}  {'config':<6} {'value':>9}  {'unit':<9} {'goal':>7}  ok  note")
+    for name, cfg_name, value, unit, goal, note in rows:
+        val = f"{value:9.0f}" if value is not None else f"{'n/a':>9}"
+        ok = "-" if value is None or goal is None else ("yes" if value >= goal else "NO")
+        goal_s = f">= {goal:g}" if goal is not None else "-"
+        print(f"{name:<{w}}  {cfg_name:<6} {val}  {unit:<9} {goal_s:>7}  {ok:<3} {note}")
+    return results
