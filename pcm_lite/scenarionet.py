@@ -271,7 +271,8 @@ class _ScenarioPickler(pickle._Pickler):
 
     dispatch = pickle._Pickler.dispatch.copy()
 
-    def save_global(self, obj, name=None):  # noqa: D102 - see the class docstring
+    def save_global(self, obj, name=None):
+        """Write numpy's reconstructors under their numpy 1.x names, every other global as usual."""
         legacy = _NUMPY1_NAMES.get(id(obj))
         if legacy is None:
             return super().save_global(obj, name)
@@ -280,7 +281,8 @@ class _ScenarioPickler(pickle._Pickler):
         self.write(pickle.STACK_GLOBAL)
         self.memoize(obj)
 
-    def save_set(self, obj):  # noqa: D102
+    def save_set(self, obj):
+        """Write a set's items in sorted order (``pickle._Pickler.save_set`` writes them unsorted)."""
         self.write(pickle.EMPTY_SET)
         self.memoize(obj)
         items = sorted(obj, key=lambda x: (type(x).__name__, repr(x)))

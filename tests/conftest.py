@@ -112,6 +112,13 @@ def tiny_db(tmp_path: Path) -> Path:
     return folder
 
 
+def pytest_collection_modifyitems(config, items):
+    """Mark every test that uses ``real_dir`` as ``real`` (``-m "not real"`` deselects them)."""
+    for item in items:
+        if "real_dir" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.real)
+
+
 @pytest.fixture
 def real_dir() -> Path:
     """``../shared/scenarionet-real`` (real Waymo databases), or skip the test when it is absent."""
