@@ -333,6 +333,17 @@ def test_skip_and_count_reasons():
     assert not samples and sk == Counter(non_finite=1)
 
 
+def test_featurize_matches_featurize_scenario():
+    sc = make_scenario(ttp=("ego", "n0", "n1"))
+    samples, skipped = featurize_scenario(sc, LITE)
+    assert [s["meta"]["track_id"] for s in samples] == ["ego", "n0", "n1"] and not skipped
+    for s in samples:
+        one = featurize(sc, s["meta"]["track_id"], 20, LITE)
+        for k in ("agents", "agents_mask", "map", "map_mask", "state0", "target", "target_mask"):
+            assert np.array_equal(one[k], s[k]), k
+    assert not np.allclose(samples[0]["map"], samples[1]["map"])  # each target has its own frame
+
+
 def test_paper_sizes():
     cfg = paper().features
     s = featurize(make_scenario(), "ego", 20, cfg)
@@ -351,7 +362,7 @@ def test_real_waymo_frames():
         pytest.skip("pcm_lite.scenarionet reader not available yet")
     cfg = FeatureConfig()
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        n = 0
+        n = moved = 0
         for sc in scenarionet.iter_scenarios(folder):
             samples, _ = featurize_scenario(sc, cfg)
             for s in samples:
@@ -366,5 +377,14 @@ def test_real_waymo_frames():
                 # the future starts near where the past ends (one step at the current speed)
                 first = int(np.argmax(s["target_mask"]))
                 jump = np.linalg.norm(s["target"][first])
-                assert jump <= abs(s["state0"][3]) * DT * (first + 1) + 1.0
+                v = float(s["state0"][3])
+                assert jump <= abs(v) * DT * (first + 1) + 1.0
+                # a moving target drives along +x: 1 s ahead lies in front, 1 s back behind (real tracks
+                # jitter step to step, so look a second away)
+                if v > 2.0 and s["target_mask"][9] and s["agents_mask"][0, -11]:
+                    ahead, behind = s["target"][9], s["agents"][0, -11, :2]
+                    assert ahead[0] > 0.3 * v and abs(ahead[1]) < 0.5 * ahead[0] + 0.5
+                    assert behind[0] < -0.1 * v and abs(behind[1]) < 0.5 * abs(behind[0]) + 0.5
+                    moved += 1
+        assert moved > 0, folder.name
         assert n > 0, folder.name
