@@ -74,6 +74,8 @@ def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Calla
     from pcm_lite.metrics import compute_metrics
 
     was_training = bool(getattr(predictor, "training", False))
+    params = list(predictor.parameters()) if hasattr(predictor, "parameters") else []
+    device = params[0].device if params else torch.device("cpu")
     if hasattr(predictor, "eval"):
         predictor.eval()
     cols: dict[str, list[np.ndarray]] = {k: [] for k in METRICS}
@@ -82,6 +84,8 @@ def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Calla
     metas: list[dict] = []
     try:
         for batch in loader:
+            if device.type != "cpu":
+                batch = batch.to(device)
             out = predictor(batch)
             m = compute_metrics(out["traj"], out["logits"], batch.target, batch.target_mask)
             for k in METRICS:

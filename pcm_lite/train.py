@@ -305,6 +305,7 @@ def train(
     progress: bool = True,
     stop_after_epoch: int | None = None,
     log_every: int = 1,
+    device: str | torch.device | None = None,
 ) -> dict:
     """Train ``model_name`` (``'pcm'`` or ``'wayformer_lite'``) and write ``best.pt``, ``last.pt`` and logs.
 
@@ -315,10 +316,15 @@ def train(
     whole run (the schedule is laid over the capped length). ``stop_after_epoch`` stops early as if the run
     had been interrupted (the schedule keeps its full length) -- used to test resuming. Returns a dict with
     the checkpoint paths, the history and the best validation metrics. Writes ``train_log.csv`` (per step) and
-    ``history.json`` (per epoch). Introduced in ``notebooks/07_training.ipynb``.
+    ``history.json`` (per epoch). ``device``: default CUDA when available (``cuda:$LOCAL_RANK`` under
+    ``torchrun``), else CPU. Under an initialised ``torch.distributed`` process group (``torchrun``) the model
+    is wrapped in ``DistributedDataParallel``, every rank takes an equal share of each epoch's batches and
+    rank 0 writes the checkpoints and logs. Introduced in ``notebooks/07_training.ipynb``.
     """
     t_start = time.perf_counter()
     set_threads(threads)
+    rank, world = _dist_info()
+    device = _resolve_device(device)
     out_dir = Path(out_dir) if out_dir is not None else _default_out_dir(cfg, model_name)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = resolve_config(cfg, model_name)
@@ -341,7 +347,10 @@ def train(
         val_ds = train_ds
         train_idx, val_idx = split_by_scenario(sample_meta(train_ds, collate_fn), cfg.train.val_fraction)
     bs, seed = cfg.train.batch_size, cfg.train.seed
-    steps_per_epoch = math.ceil(len(train_idx) / bs)
+    if math.ceil(len(train_idx) / bs) < world:
+        raise ValueError(f"{len(train_idx)} training samples make fewer batches of {bs} than the "
+                         f"{world} ranks")
+    steps_per_epoch = math.ceil(len(train_idx) / bs) // world  # per rank
     total_steps = cfg.train.epochs * steps_per_epoch
     if max_steps is not None:
         total_steps = max(1, min(total_steps, int(max_steps)))
@@ -350,7 +359,12 @@ def train(
 
     # ---- model, optimiser, schedule ------------------------------------------------------------------------
     seed_everything(seed)
-    model = model if model is not None else build(cfg)
+    model = (model if model is not None else build(cfg)).to(device)
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
     loss_fn = loss_fn or default_loss_fn(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.train.lr, total_steps=total_steps)
@@ -371,21 +385,24 @@ def train(
     for epoch in range(start_epoch, stop_epoch):
         torch.manual_seed(_derived_seed(seed, epoch, 1))
         batches = epoch_batches(train_idx, bs, seed, epoch)
+        if world > 1:  # an equal share per rank, so that the gradient all-reduces stay in step
+            batches = batches[rank::world][:steps_per_epoch]
         batches = batches[: max(0, total_steps - gstep)]
         model.train()
-        bar = _progress(len(batches), f"{model_name} epoch {epoch + 1}/{n_epochs}", progress)
+        bar = _progress(len(batches), f"{model_name} epoch {epoch + 1}/{n_epochs}", progress and rank == 0)
         t_ep, seen, losses = time.perf_counter(), 0, []
         for step, batch in enumerate(_loader(train_ds, batches, collate_fn, cfg.train.num_workers)):
             t0 = time.perf_counter()
-            out = model(batch)
+            batch = batch.to(device) if device.type != "cpu" else batch
+            out = net(batch)
             loss, parts = loss_fn(out, batch)
             where = (f"epoch {epoch + 1} of {n_epochs}, step {step + 1} of {len(batches)} in the epoch "
-                     f"(global step {gstep + 1} of {total_steps})")
-            _finite_or_raise(loss.detach(), "loss", where, batch, last_path)
+                     f"(global step {gstep + 1} of {total_steps})" + (f", rank {rank}" if world > 1 else ""))
+            _finite_or_raise(_all_ranks(loss.detach(), world), "loss", where, batch, last_path)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-            _finite_or_raise(gnorm.detach(), "gradient norm", where, batch, last_path)
+            _finite_or_raise(_all_ranks(gnorm.detach(), world), "gradient norm", where, batch, last_path)
             lr = float(sched.get_last_lr()[0])
             opt.step()
             sched.step()
@@ -415,17 +432,21 @@ def train(
         is_best = (not val_batches) or (math.isfinite(score) and score < best)
         if is_best and val_batches:
             best = score
-        content = dict(
-            state_dict=model.state_dict(), config=cfg.to_dict(), model_name=model_name, metrics=history,
-            step_log=step_log, epoch=epoch + 1, global_step=gstep, total_steps=total_steps, best=best,
-            optimizer=opt.state_dict(), scheduler=sched.state_dict(), rng=rng_state(),
-        )
-        save_checkpoint(last_path, **content)
-        if is_best:
-            save_checkpoint(best_path, **content)
-        _write_logs(out_dir, history, step_log)
-        if progress:
-            _print_epoch(rec)
+        if rank == 0:
+            content = dict(
+                state_dict=_cpu(model.state_dict()), config=cfg.to_dict(), model_name=model_name,
+                metrics=history, step_log=step_log, epoch=epoch + 1, global_step=gstep,
+                total_steps=total_steps, best=best, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
+                rng=rng_state(),
+            )
+            save_checkpoint(last_path, **content)
+            if is_best:
+                save_checkpoint(best_path, **content)
+            _write_logs(out_dir, history, step_log)
+            if progress:
+                _print_epoch(rec)
+        if world > 1:
+            torch.distributed.barrier()
     best_rec = _best_record(history)
     return {
         "out_dir": str(out_dir), "best": str(best_path), "last": str(last_path), "history": history,
@@ -433,6 +454,37 @@ def train(
         "n_train": len(train_idx), "n_val": len(val_idx), "wall_s": time.perf_counter() - t_start,
         "completed": gstep >= total_steps,
     }
+
+
+def _dist_info() -> tuple[int, int]:
+    """(rank, world size) of an initialised torch.distributed process group, else (0, 1)."""
+    d = torch.distributed
+    if d.is_available() and d.is_initialized():
+        return d.get_rank(), d.get_world_size()
+    return 0, 1
+
+
+def _resolve_device(device) -> torch.device:
+    if device is not None:
+        return torch.device(device)
+    if torch.cuda.is_available():
+        import os
+
+        return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+    return torch.device("cpu")
+
+
+def _all_ranks(value: torch.Tensor, world: int) -> torch.Tensor:
+    """``value`` if finite on every rank, else NaN on every rank (so that all ranks stop together)."""
+    if world == 1:
+        return value
+    bad = (~torch.isfinite(value)).any().float().reshape(1)
+    torch.distributed.all_reduce(bad)
+    return value if float(bad) == 0 else torch.full_like(value, float("nan"))
+
+
+def _cpu(state: dict) -> dict:
+    return {k: v.detach().cpu() for k, v in state.items()}
 
 
 def _best_record(history: list[dict]) -> dict:

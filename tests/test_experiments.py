@@ -76,3 +76,37 @@ def test_run_key_shares_identical_configs(tmp_path):
     # k and lambda do not enter a model without the disentangled encoder
     assert run_key(variant_config(base, "wayformer", 0, k=0.2), tmp_path, None) == wf
     assert run_key(variant_config(base, "pcm_no_ode", 0), tmp_path, None) not in (pcm, wf)
+
+
+def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
+    """`pcm-lite reproduce --tiny`: a few generated scenarios per city; every table, figure, the summary."""
+    pytest.importorskip("pcm_lite.synthetic")
+    from pcm_lite.cli import main
+
+    monkeypatch.setenv("PCM_LITE_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "results"
+    assert main(["reproduce", "--tiny", "--out", str(out), "--no-progress", "--threads", "1"]) == 0
+    for name in ("zero_shot", "zero_shot_cities", "domain_gap", "ablation", "k_sensitivity",
+                 "lambda_sensitivity", "latency"):
+        assert (out / f"{name}.md").is_file() and (out / f"{name}.csv").is_file(), name
+    for fig in ("qualitative", "zero_shot_cities", "ablation", "k_sensitivity", "lambda_sensitivity",
+                "latency", "loss_curves"):
+        assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+    zs = (out / "zero_shot.md").read_text()
+    for method in ("PCM-lite", "Wayformer-lite", "Constant velocity", "CTRV"):
+        assert f"| {method} |" in zs
+    assert " ± " in zs and "TINY RUN" in zs
+    summary = (out / "SUMMARY.md").read_text()
+    assert "The bar" in summary and "Ablation" in summary and "TINY RUN" in summary
+    # shared runs: PCM seed 0 (k = 0.5, lambda = 1) serves the zero-shot table, the ablation and both sweeps,
+    # so PCM at seed 0 trains 3 times (default, k = 0.2, lambda = 0) and 8 runs fill 12 table cells
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert len(runs) == 8
+    assert sum(r.startswith("pcm_") and r.endswith("_s0") and not r.startswith("pcm_no") for r in runs) == 3
+    # a second call reuses every finished run
+    import json
+
+    assert main(["reproduce", "--tiny", "--out", str(out), "--no-progress", "--threads", "1",
+                 "--skip", "latency", "figures"]) == 0
+    runs_info = json.loads((out / "summary.json").read_text())["runs"]
+    assert runs_info and all(r["reused"] for r in runs_info.values())
