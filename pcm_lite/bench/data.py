@@ -20,15 +20,20 @@ GOAL_GENERATE = 50.0  #: scenarios per second
 GOAL_FEATURIZE = 500.0  #: samples per second
 
 
-def _best_rate(fn: Callable[[], int], repeats: int) -> tuple[float, int]:
-    """Run ``fn`` (returns an item count) ``repeats`` times; the best items/second and the item count."""
-    best, n = 0.0, 0
+def _best_rate(fn: Callable[[], int], repeats: int) -> tuple[float, float, int]:
+    """Run ``fn`` (returns an item count) ``repeats`` times: best items per wall s, per CPU s, and the count.
+
+    The CPU-time rate (``time.process_time``) is what an idle core would give; on a busy machine the wall rate
+    is lower by the share of the core other processes took.
+    """
+    best, best_cpu, n = 0.0, 0.0, 0
     for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         n = fn()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         best = max(best, n / dt if dt > 0 else float("inf"))
-    return best, n
+        best_cpu = max(best_cpu, n / dc if dc > 0 else float("inf"))
+    return best, best_cpu, n
 
 
 def _sample_folders() -> list:
@@ -66,14 +71,17 @@ def run(args) -> dict:
     """Measure and print the table; return ``{row key: items per second}`` (``None``: not measurable)."""
     quick = bool(getattr(args, "quick", False))
     repeats = getattr(args, "repeats", None) or (1 if quick else 3)
-    n_gen = 3 if quick else 10  # scenarios per city
+    n_gen = 3 if quick else 8  # scenarios per city (timed once: generation is the slow part)
     lite, big = FeatureConfig(), paper().features
-    rows: list[tuple] = []  # (name, cfg, value, unit, goal, note)
+    rows: list[tuple] = []  # (name, cfg, value, cpu value, unit, goal, note)
     results: dict[str, float | None] = {}
 
-    def add(key: str, name: str, cfg_name: str, value, unit: str, goal, note: str = "") -> None:
-        rows.append((name, cfg_name, value, unit, goal, note))
-        results[key] = value
+    def add(key: str, name: str, cfg_name: str, rate, unit: str, goal, note: str = "") -> None:
+        wall, cpu = rate if isinstance(rate, (tuple, list)) else (rate, None)
+        rows.append((name, cfg_name, wall, cpu, unit, goal, note))
+        results[key] = wall
+        if cpu is not None:
+            results[f"{key}/cpu"] = cpu
 
     scenarios = []
     try:
@@ -91,13 +99,13 @@ def run(args) -> dict:
                 raws[:] = [synthetic.generate_scenario(city, 0, i) for i in range(n_gen)]
                 return n_gen
 
-            rate, _ = _best_rate(gen, repeats)
+            *rate, _ = _best_rate(gen, 1)
             add(f"generate/{city}", f"generate scenarios ({city})", "-", rate, "scn/s", GOAL_GENERATE)
             scenarios.extend(canonicalize(r, source=f"synthetic:{city}") for r in raws)
 
     for cfg_name, cfg in (("lite", lite), ("paper", big)):
         if scenarios:
-            rate, n = _best_rate(lambda cfg=cfg: _featurize_all(scenarios, cfg), repeats)
+            *rate, n = _best_rate(lambda cfg=cfg: _featurize_all(scenarios, cfg), repeats)
             add(f"featurize/{cfg_name}", "featurise (synthetic, in memory)", cfg_name, rate, "samples/s",
                 GOAL_FEATURIZE, f"{n} samples from {len(scenarios)} scenarios")
         else:
@@ -110,14 +118,14 @@ def run(args) -> dict:
 
         waymo = [sc for f in sorted(p for p in real.iterdir() if p.is_dir()) for sc in iter_scenarios(f)]
         for cfg_name, cfg in (("lite", lite), ("paper", big)):
-            rate, n = _best_rate(lambda cfg=cfg: _featurize_all(waymo, cfg), repeats)
+            *rate, n = _best_rate(lambda cfg=cfg: _featurize_all(waymo, cfg), repeats)
             add(f"featurize_real/{cfg_name}", "featurise (real Waymo, in memory)", cfg_name, rate,
                 "samples/s", GOAL_FEATURIZE, f"{n} samples from {len(waymo)} scenarios")
 
     folders = _sample_folders()
     if folders:
         fn = _read_featurize(folders, lite, limit=5 if quick else 50)
-        rate, n = _best_rate(fn, 1 if quick else 2)
+        *rate, n = _best_rate(fn, 1 if quick else 2)
         add("end_to_end/sample", "read + canonicalise + featurise (data/sample)", "lite", rate, "samples/s",
             GOAL_FEATURIZE, f"{n} samples from {len(folders)} folders")
     else:
@@ -125,16 +133,22 @@ def run(args) -> dict:
             GOAL_FEATURIZE, "n/a (data/sample is empty: run pcm-lite make-data)")
     if real is not None:
         fn = _read_featurize(sorted(p for p in real.iterdir() if p.is_dir()), lite, limit=50)
-        rate, n = _best_rate(fn, 1 if quick else 2)
+        *rate, n = _best_rate(fn, 1 if quick else 2)
         add("end_to_end/real", "read + canonicalise + featurise (real Waymo)", "lite", rate, "samples/s",
             GOAL_FEATURIZE, f"{n} samples")
 
-    print(f"pcm-lite bench data (single process, best of {repeats})")
+    print(f"pcm-lite bench data (one process, best of {repeats}; 'per CPU s' = rate on an idle core)")
     w = max(len(r[0]) for r in rows)
-    print(f"{'measurement':<{w}}  {'config':<6} {'value':>9}  {'unit':<9} {'goal':>7}  ok  note")
-    for name, cfg_name, value, unit, goal, note in rows:
-        val = f"{value:9.0f}" if value is not None else f"{'n/a':>9}"
-        ok = "-" if value is None or goal is None else ("yes" if value >= goal else "NO")
+    print(f"{'measurement':<{w}}  {'config':<6} {'per wall s':>10} {'per CPU s':>10}  {'unit':<9} "
+          f"{'goal':>7}  ok  note")
+    for name, cfg_name, wall, cpu, unit, goal, note in rows:
+        val = f"{wall:10.0f}" if wall is not None else f"{'n/a':>10}"
+        cval = f"{cpu:10.0f}" if cpu is not None else f"{'':>10}"
+        ok = "-" if wall is None or goal is None else ("yes" if wall >= goal else "NO")
         goal_s = f">= {goal:g}" if goal is not None else "-"
-        print(f"{name:<{w}}  {cfg_name:<6} {val}  {unit:<9} {goal_s:>7}  {ok:<3} {note}")
+        print(f"{name:<{w}}  {cfg_name:<6} {val} {cval}  {unit:<9} {goal_s:>7}  {ok:<3} {note}")
+    busy = [c / v for _, _, v, c, *_ in rows if v and c]
+    if busy and max(busy) > 1.3:
+        print(f"note: the machine is busy (wall rates up to {max(busy):.1f}x below CPU rates); "
+              "the 'ok' column uses wall time")
     return results
