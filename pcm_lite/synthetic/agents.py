@@ -1,0 +1,118 @@
+"""Pedestrians: walkers on sidewalks and crossers that wait at the curb for a gap, then use a crosswalk.
+
+Simple but plausible: a pedestrian follows a short path at a preferred walking speed (standing ones keep
+still), a crosser waits while a moving vehicle is close to its crosswalk, and the crosswalk counts as
+*occupied* for the drivers while someone is on it (see :mod:`pcm_lite.synthetic.drivers`). Introduced in
+``notebooks/01_scenarios.ipynb``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pcm_lite.synthetic.roads import Network, _clip_square, arclength, resample, tangents
+
+PED_STEP = 0.5  #: path resolution (m)
+
+
+class Pedestrians:
+    """State of all pedestrians of one scenario; :meth:`step` advances them by ``dt``."""
+
+    def __init__(self, net: Network, city, rng: np.random.Generator, duration: float, map_half: float):
+        """Place walkers on sidewalks and crossers at crosswalks inside the written map."""
+        walks = [
+            p for p in (_clip_square(sw, map_half) for sw in net.sidewalks) if p is not None and len(p) > 12
+        ]
+        cws = [i for i, c in enumerate(net.crosswalks) if np.all(np.abs(c["center"]) < map_half - 3)]
+        total = sum(arclength(p)[-1] for p in walks)
+        n = int(rng.poisson(city.pedestrians * total / 100.0))
+        n_cross = int(rng.binomial(n, city.crossing_fraction)) if cws else 0
+        paths, gate, cw, on, off, vdes = [], [], [], [], [], []
+        for k in range(n):
+            v = float(np.clip(rng.normal(1.3, 0.2), 0.7, 1.9)) if rng.random() > 0.12 else 0.0
+            need = max(v, 0.3) * duration + 6.0
+            if k < n_cross:
+                ci = cws[int(rng.integers(len(cws)))]
+                c = net.crosswalks[ci]
+                e0, e1 = c["ends"] if rng.random() < 0.5 else c["ends"][::-1]
+                d = (e1 - e0) / max(np.hypot(*(e1 - e0)), 1e-6)
+                back = rng.uniform(0.0, 5.0)
+                start = e0 - d * back
+                pts = resample(np.stack([start, e1 + d * max(need, 8.0)]), PED_STEP)
+                width = float(np.hypot(*(e1 - e0)))
+                gate.append(back)
+                on.append(back - 0.5)
+                off.append(back + width)
+                cw.append(ci)
+                v = v if v > 0 else 1.2
+            else:
+                if not walks:
+                    continue
+                p = walks[int(rng.integers(len(walks)))]
+                if rng.random() < 0.5:
+                    p = p[::-1]
+                s = arclength(p)
+                a = rng.uniform(0, max(s[-1] - 2.0, 0.1))
+                piece = resample(p, PED_STEP, a, s[-1])
+                ext = piece[-1] + tangents(piece)[-1] * max(need, 1.0)
+                pts = resample(np.vstack([piece, ext[None]]), PED_STEP)
+                gate.append(1e9)
+                on.append(1e9)
+                off.append(-1e9)
+                cw.append(-1)
+            paths.append(pts)
+            vdes.append(v)
+        self.n = len(paths)
+        m = max([len(p) for p in paths], default=2)
+        self.path = np.zeros((self.n, m, 2))
+        for i, p in enumerate(paths):
+            self.path[i, : len(p)] = p
+            self.path[i, len(p) :] = p[-1]
+        self.tan = np.stack([tangents(p) for p in self.path]) if self.n else np.zeros((0, m, 2))
+        self.vdes = np.array(vdes)
+        self.v = self.vdes.copy()
+        self.s = np.zeros(self.n)
+        self.gate, self.on, self.off = np.array(gate), np.array(on), np.array(off)
+        self.cw = np.array(cw, dtype=int)
+        self.committed = np.zeros(self.n, bool)
+        self.n_cw = len(net.crosswalks)
+        self.cw_center = np.array([c["center"] for c in net.crosswalks]).reshape(-1, 2)
+        self.heading0 = np.arctan2(self.tan[:, 0, 1], self.tan[:, 0, 0]) if self.n else np.zeros(0)
+        self.sway = rng.uniform(0, 2 * np.pi, self.n)
+        self.length = rng.uniform(0.4, 0.7, self.n)
+        self.width = rng.uniform(0.45, 0.75, self.n)
+        self.height = rng.uniform(1.5, 1.9, self.n)
+
+    def occupied(self) -> np.ndarray:
+        """``(n_crosswalks,)`` bool: someone is on the crosswalk now."""
+        occ = np.zeros(self.n_cw, bool)
+        on = (self.cw >= 0) & (self.s >= self.on) & (self.s <= self.off)
+        occ[self.cw[on]] = True
+        return occ
+
+    def step(self, dt: float, veh_xy: np.ndarray, veh_v: np.ndarray, veh_active: np.ndarray) -> None:
+        """Advance by ``dt``; crossers wait at the curb while a moving vehicle is near their crosswalk."""
+        if not self.n:
+            return
+        at_gate = (self.cw >= 0) & (self.s >= self.gate - 0.3) & ~self.committed
+        if at_gate.any() and len(veh_xy):
+            c = self.cw_center[self.cw[at_gate]]  # (n_g, 2)
+            d = np.hypot(*(c[:, None] - veh_xy[None]).transpose(2, 0, 1))  # (n_g, N)
+            busy = ((d < 6.0 + 3.0 * veh_v[None]) & (veh_v[None] > 1.0) & veh_active[None]).any(axis=1)
+            self.committed[np.flatnonzero(at_gate)[~busy]] = True
+        go = ~at_gate | self.committed
+        target = np.where(go, self.vdes, 0.0)
+        self.v += np.clip(target - self.v, -1.5 * dt, 1.0 * dt)
+        self.s = np.minimum(self.s + self.v * dt, (self.path.shape[1] - 1) * PED_STEP)
+
+    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Current positions ``(n, 2)`` (with a small gait sway) and headings ``(n,)``."""
+        k = np.minimum((self.s / PED_STEP).astype(int), self.path.shape[1] - 2)
+        f = (self.s / PED_STEP - k)[:, None]
+        ar = np.arange(self.n)
+        pos = self.path[ar, k] * (1 - f) + self.path[ar, k + 1] * f
+        tan = self.tan[ar, k]
+        sway = 0.03 * np.sin(2 * np.pi * 0.9 * t + self.sway) * (self.v > 0.2)
+        pos = pos + sway[:, None] * np.stack([-tan[:, 1], tan[:, 0]], axis=1)
+        head = np.where(self.v > 0.2, np.arctan2(tan[:, 1], tan[:, 0]), self.heading0)
+        return pos, head

@@ -1,0 +1,400 @@
+"""Drivers and cyclists: kinematic bicycle model + pure-pursuit lane following + IDM + right of way.
+
+Every vehicle (and cyclist) follows a route through the lane graph (turn choices drawn at each junction). Each
+step of dt = 0.1 s it chooses
+
+* a steering angle by **pure pursuit** towards a point ``L_d`` ahead on its route (rate- and angle-limited),
+* an acceleration by the **Intelligent Driver Model**: free-road term towards a desired speed that respects
+  the speed limit and a comfortable lateral acceleration in curves and turns, and interaction terms with the
+  leader on its route, with a closed stop line (junction right of way, stop signs) and with an occupied
+  crosswalk,
+
+and the state ``s = (x, y, theta, v)`` of the rear axle is integrated with the kinematic bicycle model
+``x' = v cos(theta), y' = v sin(theta), theta' = v tan(delta) / L, v' = a`` at ``dt / SUBSTEPS``. Right of
+way: a driver may enter a junction when no conflicting movement is inside it and no conflicting movement with
+priority arrives within the driver's gap-acceptance time (all-way stops: stop first, then first come first
+served). Introduced in ``notebooks/01_scenarios.ipynb``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pcm_lite.synthetic.cities import CityPreset
+from pcm_lite.synthetic.roads import Network, arclength
+
+DT = 0.1  #: recorded step (s)
+SUBSTEPS = 2  #: integration substeps per step
+LOOKAHEAD = 90.0  #: path beyond the distance a vehicle can travel (m)
+FAR = -1.0e6  #: "lane not on this route" marker
+
+
+def _clip(x, lo, hi):
+    """``np.clip`` without its per-call overhead (it dominates on small arrays)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def _agent_params(city: CityPreset, rng: np.random.Generator, kind: str) -> dict:
+    """Draw size and driver parameters for one vehicle or cyclist."""
+    if kind == "cyclist":
+        return dict(
+            kind=kind,
+            length=rng.uniform(1.6, 1.9),
+            width=rng.uniform(0.6, 0.8),
+            height=rng.uniform(1.6, 1.9),
+            wheelbase=1.1,
+            vmax=float(np.clip(rng.normal(5.0, 0.8), 3.0, 7.5)),
+            factor=10.0,
+            T=1.0,
+            s0=1.5,
+            a=1.0,
+            b=1.5,
+            a_lat=1.5,
+            gap=city.gap_acceptance,
+            patience=city.patience,
+            steer=0.7,
+        )
+    heavy = rng.random() < city.heavy_fraction
+    length = rng.uniform(9.5, 12.0) if heavy else float(np.clip(rng.normal(4.6, 0.35), 3.8, 5.6))
+    return dict(
+        kind=kind,
+        length=length,
+        width=2.5 if heavy else float(np.clip(rng.normal(1.9, 0.1), 1.6, 2.2)),
+        height=3.2 if heavy else float(np.clip(rng.normal(1.6, 0.15), 1.3, 2.1)),
+        wheelbase=length * (0.55 if heavy else 0.6),
+        vmax=1e3,
+        factor=float(np.clip(rng.normal(*city.desired_speed_factor), 0.75, 1.35)) * (0.9 if heavy else 1.0),
+        T=float(np.clip(rng.normal(*city.time_headway), 0.6, 3.0)),
+        s0=city.min_gap * rng.uniform(0.8, 1.2),
+        a=city.max_accel * rng.uniform(0.8, 1.2) * (0.6 if heavy else 1.0),
+        b=city.comfort_decel * rng.uniform(0.85, 1.15),
+        a_lat=city.lateral_accel * rng.uniform(0.85, 1.15) * (0.7 if heavy else 1.0),
+        gap=city.gap_acceptance * rng.uniform(0.8, 1.2),
+        patience=city.patience * rng.uniform(0.7, 1.3),
+        steer=0.6,
+    )
+
+
+def spawn(net: Network, city: CityPreset, rng: np.random.Generator, duration: float) -> list[dict]:
+    """Initial vehicles and cyclists on road lanes, plus vehicles that enter at the border later."""
+    lens = np.array([arclength(ln.pts)[-1] for ln in net.lanes])
+    specs: list[dict] = []
+    for li, ln in enumerate(net.lanes):
+        if ln.kind != "road":
+            continue
+        taken: list[float] = []
+        n_v = rng.poisson(city.vehicle_density * lens[li] / 1000.0)
+        n_c = rng.poisson(city.cyclists * lens[li] / 2000.0) if ln.k == ln.n - 1 else 0
+        arc = arclength(ln.pts)
+        for kind, n in (("vehicle", n_v), ("cyclist", n_c)):
+            end = lens[li] - (12.0 if ln.end_j >= 0 else 3.0)  # front bumper well before the stop line
+            for a in rng.uniform(0, max(end, 0.5), size=n if end > 0 else 0):
+                k = min(int(np.searchsorted(arc, a)), len(arc) - 1)
+                p, tv = ln.pts[k], ln.pts[min(k + 1, len(arc) - 1)] - ln.pts[max(k - 1, 0)]
+                if np.abs(p).max() > net.map_half and p @ tv > 0:
+                    continue  # outside the written map and driving away from it: never seen
+                if all(abs(a - b) > 9.0 for b in taken):
+                    taken.append(a)
+                    specs.append(dict(_agent_params(city, rng, kind), lane=li, arc0=float(a), t_spawn=0.0))
+        if ln.start_j < 0 and np.any(np.abs(ln.pts[0]) > net.half - 8):  # border entry: inflow
+            n_in = rng.poisson(city.inflow_per_lane / 60.0 * duration)
+            for t in rng.uniform(0.5, duration, size=n_in):
+                specs.append(dict(_agent_params(city, rng, "vehicle"), lane=li, arc0=0.0, t_spawn=float(t)))
+    return specs
+
+
+def _route(net: Network, lens: np.ndarray, lane: int, need: float, probs: dict, rng) -> list[int]:
+    seq, total = [lane], lens[lane]
+    while total < need:
+        ln = net.lanes[seq[-1]]
+        if not ln.exit:
+            break
+        if ln.kind == "road":
+            w = np.array([probs[net.lanes[c].turn] for c in ln.exit]) + 1e-9
+            nxt = ln.exit[int(rng.choice(len(w), p=w / w.sum()))]
+        else:
+            nxt = ln.exit[0]
+        seq.append(nxt)
+        total += lens[nxt]
+    return seq
+
+
+def simulate(
+    net: Network,
+    city: CityPreset,
+    rng: np.random.Generator,
+    n_steps: int,
+    peds=None,
+    trace: list | None = None,
+) -> dict:
+    """Simulate ``n_steps`` steps of dt = 0.1 s; return per-step rear-axle states and agent attributes.
+
+    Returns a dict with ``x, y, theta, v`` (N, n_steps), ``active`` (N, n_steps) bool, ``params`` (list of
+    dict) and the pedestrian states ``ped_xy`` (M, n_steps, 2), ``ped_theta`` (M, n_steps) when ``peds`` is
+    given. ``trace``, if a list, receives one dict of the right-of-way variables per step (for debugging and
+    tests).
+    """
+    duration = n_steps * DT
+    specs = spawn(net, city, rng, duration)
+    lanes = net.lanes
+    n_l = len(lanes)
+    lens = np.array([arclength(ln.pts)[-1] for ln in lanes])
+    N = len(specs)
+    vmax_city = max(city.speed_limit_kmh, city.speed_limit_side_kmh) / 3.6 * 1.4
+    P = int(np.ceil(max([s["arc0"] for s in specs], default=0) + vmax_city * duration + LOOKAHEAD))
+    q = np.arange(P, dtype=float)
+    G = 8
+    path = np.zeros((N, P, 2))
+    lane_at = np.full((N, P), n_l, dtype=np.int64)
+    limit = np.zeros((N, P))
+    M = np.full((N, n_l + 1), FAR)
+    gate_s = np.full((N, G), 1e9)
+    gate_e = np.full((N, G), 1e9)
+    gate_c = np.full((N, G), n_l, dtype=np.int64)
+    cw_id = np.full((N, G, 2), -1, dtype=np.int64)
+    cw_s = np.full((N, G, 2), 1e9)
+    probs_v = dict(zip("LSR", city.turn_probs))
+    probs_c = {"L": 0.05, "S": 0.8, "R": 0.15}
+    for i, sp in enumerate(specs):
+        seq = _route(
+            net,
+            lens,
+            sp["lane"],
+            sp["arc0"] + vmax_city * duration + LOOKAHEAD,
+            probs_c if sp["kind"] == "cyclist" else probs_v,
+            rng,
+        )
+        pts = np.vstack([lanes[seq[0]].pts] + [lanes[li].pts[1:] for li in seq[1:]])
+        starts = np.concatenate([[0.0], np.cumsum(lens[seq])[:-1]])
+        arc = arclength(pts)
+        t_last = (pts[-1] - pts[-2]) / max(np.hypot(*(pts[-1] - pts[-2])), 1e-9)
+        pts = np.vstack([pts, pts[-1] + t_last * (P + 5.0 - arc[-1])])
+        arc = np.append(arc, P + 5.0)
+        starts = starts * arc[-2] / max(starts[-1] + lens[seq[-1]], 1e-9)  # consistent with the joined arc
+        path[i, :, 0], path[i, :, 1] = np.interp(q, arc, pts[:, 0]), np.interp(q, arc, pts[:, 1])
+        k = np.searchsorted(starts, q, side="right") - 1
+        seq_a = np.array(seq)
+        lane_at[i] = np.where(q <= arc[-2], seq_a[k], n_l)
+        spd = np.array([lanes[li].speed_kmh for li in seq]) / 3.6
+        limit[i] = np.minimum(spd[k] * sp["factor"], sp["vmax"])
+        g = 0
+        for kk in range(len(seq) - 1, -1, -1):
+            M[i, seq[kk]] = starts[kk]
+        for kk, li in enumerate(seq):
+            ln = lanes[li]
+            if ln.kind != "conn" or g >= G:
+                continue
+            gate_s[i, g] = starts[kk] - (4.5 if ln.cw_in >= 0 else 0.6)
+            gate_e[i, g] = starts[kk] + lens[li] + (4.0 if ln.cw_out >= 0 else 0.0)
+            gate_c[i, g] = li
+            cw_id[i, g] = (ln.cw_in, ln.cw_out)
+            cw_s[i, g] = (starts[kk] - 2.0, starts[kk] + lens[li] + 1.5)
+            g += 1
+        if sp["kind"] == "cyclist":  # ride near the right edge, or in the bike lane (then off the car lane)
+            off = np.array([lanes[li].bike_offset for li in seq])[k]
+            ker = np.ones(9) / 9.0
+            off = np.convolve(np.pad(off, 4, mode="edge"), ker, mode="valid")
+            tg = np.gradient(path[i], axis=0)
+            tg /= np.maximum(np.hypot(tg[:, 0], tg[:, 1]), 1e-9)[:, None]
+            path[i] += off[:, None] * np.stack([tg[:, 1], -tg[:, 0]], axis=1)
+            if np.any(off > city.lane_width / 2):
+                M[i] = FAR
+                lane_at[i] = np.where(off > city.lane_width / 2, n_l, lane_at[i])
+    # --- per-agent constants
+    par = {
+        key: np.array([sp[key] for sp in specs], dtype=float).reshape(N)
+        for key in (
+            "length",
+            "wheelbase",
+            "T",
+            "s0",
+            "a",
+            "b",
+            "a_lat",
+            "gap",
+            "patience",
+            "steer",
+            "t_spawn",
+        )
+    }
+    Lw, length = par["wheelbase"], par["length"]
+    front_off = Lw / 2 + length / 2  # rear axle -> front bumper
+    rear_off = Lw / 2 - length / 2  # rear axle -> rear bumper (negative)
+    sqrt_ab = np.sqrt(par["a"] * par["b"])
+    # tangents, curvature and the speed envelope (limit, curves, comfortable braking towards both)
+    tg = np.empty_like(path)
+    tg[:, 1:-1] = path[:, 2:] - path[:, :-2]
+    tg[:, 0], tg[:, -1] = path[:, 1] - path[:, 0], path[:, -1] - path[:, -2]
+    tg /= np.maximum(np.hypot(tg[..., 0], tg[..., 1]), 1e-9)[..., None]
+    psi = np.unwrap(np.arctan2(tg[..., 1], tg[..., 0]), axis=1)
+    kappa = np.abs(np.gradient(psi, axis=1))
+    c = np.cumsum(np.pad(kappa, ((0, 0), (3, 3)), mode="edge"), axis=1)
+    kappa = (c[:, 7:] - c[:, :-7]) / 7.0  # (N, P-1) moving average over 7 m
+    kappa = np.pad(kappa, ((0, 0), (0, P - kappa.shape[1])), mode="edge")
+    vt = np.minimum(limit, np.sqrt(par["a_lat"][:, None] / np.maximum(kappa, 1e-4)))
+    bc = 0.7 * par["b"][:, None] * q[None]
+    env = np.sqrt(np.maximum(np.minimum.accumulate((vt**2 + 2 * bc)[:, ::-1], axis=1)[:, ::-1] - 2 * bc, 0.0))
+    # --- initial state
+    ar = np.arange(N)
+    s = np.array([sp["arc0"] for sp in specs])
+    k0 = s.astype(int)
+    x, y = path[ar, k0, 0].copy(), path[ar, k0, 1].copy()
+    th = np.arctan2(tg[ar, k0, 1], tg[ar, k0, 0])
+    v = env[ar, k0] * rng.uniform(0.5, 0.9, N)
+    d0 = gate_s[:, 0] - (s + front_off)  # start slow enough to stop at the first stop line
+    v = np.where(d0 < 1e8, np.minimum(v, np.sqrt(2.0 * par["b"] * np.maximum(d0 - 3.0, 0.0))), v)
+    delta = np.zeros(N)
+    acc = np.zeros(N)
+    active = par["t_spawn"] <= 0.0
+    committed = np.zeros(N, bool)
+    stopped_at = np.full(N, np.inf)
+    waited = np.zeros(N)
+    g_prev = np.zeros(N, dtype=np.int64)
+    eye = np.eye(N, dtype=bool)
+    lower = np.tri(N, k=-1, dtype=bool)  # [i, j]: j < i
+    conf = np.zeros((N, N), bool)  # [i, j]: the movements of i and j at their next junctions conflict
+    prio = np.zeros((N, N), bool)  # [i, j]: j has right of way over i
+    a_max, steer, s0, T_h, gap_acc, patience = (
+        par["a"],
+        par["steer"],
+        par["s0"],
+        par["T"],
+        par["gap"],
+        par["patience"],
+    )
+    b_c = par["b"]
+    start_lane = np.array([sp["lane"] for sp in specs])
+    out_x, out_y = np.zeros((N, n_steps)), np.zeros((N, n_steps))
+    out_th, out_v = np.zeros((N, n_steps)), np.zeros((N, n_steps))
+    out_act = np.zeros((N, n_steps), bool)
+    n_p = peds.n if peds is not None else 0
+    ped_xy, ped_th = np.zeros((n_p, n_steps, 2)), np.zeros((n_p, n_steps))
+    dts = DT / SUBSTEPS
+    for t in range(n_steps):
+        # progress along the route: project the rear axle on the path (two Newton steps)
+        for _ in range(2):
+            k = _clip(s.astype(int), 0, P - 2)
+            f = s - k
+            px = path[ar, k, 0] + f * (path[ar, k + 1, 0] - path[ar, k, 0])
+            py = path[ar, k, 1] + f * (path[ar, k + 1, 1] - path[ar, k, 1])
+            s = _clip(s + (x - px) * tg[ar, k, 0] + (y - py) * tg[ar, k, 1], 0.0, P - 2.0)
+        k = s.astype(int)
+        # leader on the route: other agents on lanes that lie ahead on my route
+        lj = lane_at[ar, k]
+        local = s - M[ar, lj]  # (N,) arc of j on its current lane
+        pos = M[:, lj] + local[None, :]  # (N, N) j's rear axle in i's route coordinates
+        rel = pos - s[:, None]
+        ok = (M[:, lj] > FAR / 2) & (rel > 0.1) & (rel < 100.0) & active[None, :] & ~eye
+        gap = np.where(ok, rel + rear_off[None, :] - front_off[:, None], np.inf)
+        jl = np.argmin(gap, axis=1)
+        g_lead = gap[ar, jl]
+        v_lead = v[jl]
+        # dormant agents enter when their entry is clear
+        if not active.all():
+            wake = ~active & (t * DT >= par["t_spawn"]) & (g_lead > 12.0)
+            twin = wake[None, :] & lower & (start_lane[:, None] == start_lane[None, :])
+            active |= wake & ~twin.any(axis=1)  # one entry per lane and step
+        # junction right of way
+        g = (gate_e < (s + rear_off)[:, None]).sum(axis=1).clip(max=G - 1)
+        new_gate = g != g_prev
+        committed[new_gate], stopped_at[new_gate], waited[new_gate] = False, np.inf, 0.0
+        g_prev = g
+        gc = gate_c[ar, g]
+        d = gate_s[ar, g] - (s + front_off)  # front bumper to the stop line
+        inside = (d <= 0.0) & active & (gc < n_l)
+        appr = (d > 0.0) & (d < 110.0) & active & (gc < n_l)
+        stop_req = net.must_stop[gc]
+        just_stopped = appr & (d < 4.0) & (v < 0.3) & ~np.isfinite(stopped_at)
+        stopped_at[just_stopped] = t
+        if t == 0 or new_gate.any():  # the (N, N) gathers only change when someone passes a junction
+            ch = np.flatnonzero(new_gate) if t else ar
+            conf[ch, :], conf[:, ch] = (
+                net.conflict[gc[ch, None], gc[None, :]],
+                net.conflict[gc[:, None], gc[None, ch]],
+            )
+            prio[ch, :], prio[:, ch] = (
+                net.priority[gc[ch, None], gc[None, :]],
+                net.priority[gc[:, None], gc[None, ch]],
+            )
+            conf &= ~eye
+        eta = d / np.maximum(v, 1.0)
+        aw = net.allway[gc]
+        waiting_first = np.isfinite(stopped_at)[None, :] & (stopped_at[None, :] < stopped_at[:, None])
+        block = conf & (
+            inside[None, :]
+            | np.where(
+                aw[:, None],
+                appr[None, :] & waiting_first,
+                appr[None, :] & prio & (eta[None, :] < gap_acc[:, None]),
+            )
+        )
+        waited = np.where(appr & (v < 0.5) & (d < 12.0), waited + DT, waited)
+        impatient = appr & (waited > patience)
+        first = impatient[None, :] & (
+            (waited[None, :] > waited[:, None]) | ((waited[None, :] == waited[:, None]) & lower)
+        )
+        busy = conf & (inside | (committed & appr))[None, :]
+        permitted = (~block.any(axis=1) | (impatient & ~(conf & first).any(axis=1))) & ~busy.any(axis=1)
+        permitted &= ~stop_req | np.isfinite(stopped_at)
+        # ties (two conflicting drivers cleared in the same step): the lower index goes first
+        permitted &= ~(conf & (appr & permitted & ~committed)[None, :] & lower).any(axis=1) | committed
+        committed |= appr & permitted & (d < np.maximum(3.0, v * v / (2 * b_c) + 2.0))
+        closed = appr & ~committed & ~permitted
+        stop_now = appr & stop_req & ~np.isfinite(stopped_at)
+        g_gate = np.where(closed | stop_now, d + s0 - 0.5, np.inf)
+        if trace is not None:
+            trace.append(
+                dict(
+                    d=d.copy(),
+                    gate=gc.copy(),
+                    permitted=permitted.copy(),
+                    committed=committed.copy(),
+                    closed=closed.copy(),
+                    lead_gap=g_lead.copy(),
+                    v=v.copy(),
+                )
+            )
+        # crosswalks occupied by pedestrians
+        g_cw = np.full(N, np.inf)
+        if peds is not None and peds.n:
+            occ = np.append(peds.occupied(), False)
+            ids, arcs = cw_id[ar, g], cw_s[ar, g]  # (N, 2)
+            dcw = arcs - 1.5 - (s + front_off)[:, None]
+            hit = occ[ids] & (dcw > -0.5)
+            g_cw = np.where(hit, dcw + s0[:, None], np.inf).min(axis=1)
+        # IDM
+        v0 = np.maximum(env[ar, k], 0.5)
+        r = v / v0
+        free = 1.0 - (r * r) * (r * r)
+        s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / (2 * sqrt_ab))
+        inter = s_star / np.maximum(g_lead, 0.1)
+        inter = inter * inter
+        s_stop = s0 + np.maximum(0.0, v * T_h + v * v / (2 * sqrt_ab))
+        i2 = s_stop / np.maximum(np.minimum(g_gate, g_cw), 0.1)
+        inter = np.maximum(inter, i2 * i2)
+        a_cmd = _clip(a_max * (free - inter), -8.0, a_max)
+        acc = acc + _clip(a_cmd - acc, -1.5, 0.5)
+        # pure pursuit towards a point L_d ahead
+        ld = _clip(0.5 * v + 3.5, 4.0, 16.0)
+        kt = np.minimum((s + ld).astype(int), P - 1)
+        dx, dy = path[ar, kt, 0] - x, path[ar, kt, 1] - y
+        alpha = np.arctan2(dy, dx) - th
+        dist = np.maximum(np.hypot(dx, dy), 1.0)
+        d_cmd = _clip(np.arctan2(2.0 * Lw * np.sin(alpha), dist), -steer, steer)
+        delta = delta + _clip(d_cmd - delta, -0.08, 0.08)
+        # record, then integrate the kinematic bicycle model
+        out_x[:, t], out_y[:, t], out_th[:, t], out_v[:, t], out_act[:, t] = x, y, th, v, active
+        if peds is not None and peds.n:
+            ped_xy[:, t], ped_th[:, t] = peds.state(t * DT)
+            peds.step(DT, np.stack([x, y], 1), v, active)
+        mv = active * dts
+        yaw_k = np.tan(delta) / Lw
+        for _ in range(SUBSTEPS):
+            vd = v * mv
+            x = x + vd * np.cos(th)
+            y = y + vd * np.sin(th)
+            th = th + vd * yaw_k
+            v = np.maximum(v + mv * acc, 0.0)
+    return dict(
+        x=out_x, y=out_y, theta=out_th, v=out_v, active=out_act, params=specs, ped_xy=ped_xy, ped_theta=ped_th
+    )
