@@ -143,8 +143,13 @@ def _save_shard(path: Path, shard: dict, identity: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     info = {"identity": identity, "skipped": dict(shard["skipped"]), "num_scenarios": shard["num_scenarios"]}
     tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.npz")
-    np.savez_compressed(tmp, **shard["arrays"], meta=np.array(json.dumps(shard["meta"])),
-                        info=np.array(json.dumps(info, sort_keys=True)))
+    arrays = {**shard["arrays"], "meta": np.array(json.dumps(shard["meta"])),
+              "info": np.array(json.dumps(info, sort_keys=True))}
+    # what np.savez_compressed writes, at zlib level 1: mostly-zero padding compresses ~as well, 3-5x faster
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, arr in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
     os.replace(tmp, path)
 
 
