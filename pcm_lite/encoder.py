@@ -1,6 +1,6 @@
 """Scene embeddings Z_X, Z_M and the Perceiver-style scene encoder g_theta1 (paper Section III-C).
 
-Introduced in ``notebooks/03_encoder.ipynb``.
+Introduced in ``notebooks/03_perceiver_encoder.ipynb``.
 
 Pipeline for one batch (B samples, A agents, P polylines, T_H = 21 past steps, L points per polyline)::
 
@@ -64,7 +64,7 @@ _SCALE_BY_NAME = {
 def feature_scale(names: tuple[str, ...]) -> torch.Tensor:
     """Return the divisor of each channel in ``names`` (1 for channels without a physical unit).
 
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
     return torch.tensor([_SCALE_BY_NAME.get(n, 1.0) for n in names], dtype=torch.float32)
 
@@ -81,7 +81,7 @@ class MultiHeadAttention(nn.Module):
     ``return_attn`` the same maths is written out so that the weights can be returned (for the notebooks).
     A row whose keys are *all* masked would be softmax over nothing (NaN): such a row attends to nothing, its
     output is exactly zero and its weights are zero (it then only keeps its residual).
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, d: int, num_heads: int, dropout: float = 0.0):
@@ -127,7 +127,7 @@ class MultiHeadAttention(nn.Module):
 class FeedForward(nn.Module):
     """Position-wise feed-forward ``Linear(d, ff_mult*d) -> GELU -> Linear(ff_mult*d, d)``.
 
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, d: int, ff_mult: int, dropout: float = 0.0):
@@ -146,7 +146,7 @@ class AttentionBlock(nn.Module):
 
     Self-attention when ``kv`` is None (keys = the queries themselves), cross-attention otherwise.
     ``forward(x, kv=None, key_valid=None, return_attn=False) -> (x, attn)``.
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, d: int, num_heads: int, ff_mult: int, dropout: float = 0.0, cross: bool = False):
@@ -175,7 +175,7 @@ class AgentEmbedding(nn.Module):
 
     ``forward(agents (B, A, T_H, F_A), agents_mask (B, A, T_H)) -> (z_x (B, A, d), agent_valid (B, A))``.
     Invalid steps are zeroed and the validity flag is an extra channel; an agent with no valid step is padding
-    (``agent_valid`` False, embedding zero). Introduced in notebooks/03_encoder.ipynb.
+    (``agent_valid`` False, embedding zero). Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, d: int, history_steps: int = 21):
@@ -208,7 +208,7 @@ class MapEmbedding(nn.Module):
     (so each valid polyline's embedding has zero mean, unit variance over its d dims, the scale of the
     N(0, I) intervention samples). A polyline without valid points is padding (``map_valid`` False,
     embedding zero).
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, d: int):
@@ -242,7 +242,7 @@ class PerceiverEncoder(nn.Module):
     returns ``(C, attn)``; ``attn`` is ``None`` or a dict ``{"cross": [(B, H, num_latents, A+P)] * n_cross,
     "self": [(B, H, num_latents, num_latents)] * n_self}``; key index < A is agent i, A + j is polyline j.
     The same weights encode the original tokens and the intervened ones (C and C~ of Eq. 5).
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -277,7 +277,7 @@ class PerceiverEncoder(nn.Module):
 class SceneEmbedding(nn.Module):
     """Both embeddings: ``forward(batch) -> (z_x, z_m, agent_valid, map_valid)`` (see the two classes).
 
-    Introduced in notebooks/03_encoder.ipynb.
+    Introduced in notebooks/03_perceiver_encoder.ipynb.
     """
 
     def __init__(self, cfg: ModelConfig, history_steps: int = 21):

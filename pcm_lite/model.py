@@ -1,6 +1,6 @@
 """PCM, the Physics-guided Causal Model (paper Fig. 2), with its ablation switches; Wayformer-lite.
 
-Introduced in ``notebooks/05_causal_ode_decoder.ipynb`` (ablations in ``notebooks/07_training.ipynb``)::
+Introduced in ``notebooks/05_causal_ode_decoder.ipynb`` (ablations in ``notebooks/09_ablations.ipynb``)::
 
     batch --SceneEmbedding--> Z_X, Z_M                                           (encoder.py)
     Z_M --do(Z_M^-)--> Z_M~                       training only, cfg.use_disentangle (disentangle.py)

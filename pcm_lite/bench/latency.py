@@ -1,0 +1,186 @@
+"""``pcm-lite bench latency``: latency at batch 1, ODE function evaluations, batched modes vs a loop.
+
+Introduced in the appendix notebook on speed. What it measures (CPU, ``torch.set_num_threads(args.threads)``,
+default 2 = the course laptop; ``torch.inference_mode``; ``model.eval()``; a random but realistic batch of the
+config's sizes from :func:`pcm_lite.testing.random_batch`; warm-up calls first, then ``args.repeats`` timed
+calls, default 50, 10 with ``--quick``; the median is reported, the fastest call and p90 next to it, so that
+noise from other processes on the same cores shows):
+
+1. **Models**: PCM at ``lite`` (its preset solver) and ``paper`` (dopri5) sizes, Wayformer-lite at both sizes,
+   and the physics baselines ConstantVelocity / CTRV. Goals printed next to the numbers: lite <= 5 ms,
+   paper <= 37 ms (the paper's own figure, Table V, measured on an RTX A5000 GPU - ours is a CPU).
+2. **ODE solvers**: for the same (untrained) weights, each method's function evaluations per rollout (NFE),
+   the rollout's latency, the whole model's latency, and the largest position error against a tight reference
+   solve (dopri5, rtol = atol = 1e-7): dopri5 at the config's tolerances, rk4 and euler at the config's step,
+   and rk4 at 0.5 s (torchdiffeq interpolates the 0.1 s outputs linearly between its steps). NFE of an
+   adaptive solver depends on the learned vector field: trained weights can need more (or fewer) steps than
+   these random ones. The solver and loop tables use a fifth of the repeats (at least 3).
+3. **Batched vs loop**: the m dynamics MLPs in one batched matmul vs the per-mode Python loop reference
+   (:meth:`pcm_lite.neural_ode.NeuralODE.forward_loop`), same solver, same weights; the two are timed
+   alternately, call by call, so that both see the same background load.
+
+All numbers are wall-clock on whatever machine runs it; they are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import statistics
+import time
+
+import torch
+
+from pcm_lite.config import Config, lite, paper
+from pcm_lite.model import PCM, build_model, count_parameters
+from pcm_lite.testing import random_batch
+
+GOALS_MS: dict[str, float] = {"lite": 5.0, "paper": 37.0}  #: PCM latency goals at batch 1 (see module doc)
+#: (method, fixed step in s or None for the config's) compared in the ODE table
+METHODS: tuple[tuple[str, float | None], ...] = (
+    ("dopri5", None), ("rk4", None), ("euler", None), ("rk4", 0.5),
+)
+
+
+def _stats(ts: list[float]) -> dict[str, float]:
+    ts = sorted(ts)
+    p90 = ts[min(len(ts) - 1, int(0.9 * len(ts)))]
+    return {"median_ms": statistics.median(ts), "min_ms": ts[0], "p90_ms": p90}
+
+
+def time_calls(fns: list, repeats: int, warmup: int) -> list[dict[str, float]]:
+    """Warm up, then time ``fns`` alternately ``repeats`` times each; per fn: median / min / p90 in ms."""
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    ts = [[] for _ in fns]
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            ts[i].append((time.perf_counter() - t0) * 1e3)
+    return [_stats(t) for t in ts]
+
+
+def time_call(fn, repeats: int, warmup: int) -> dict[str, float]:
+    """Call ``fn`` ``warmup`` times untimed, then ``repeats`` times; return median / min / p90 in ms."""
+    return time_calls([fn], repeats, warmup)[0]
+
+
+def _with_method(model: PCM, method: str, step: float | None = None) -> PCM:
+    """The same weights with another ODE solver (and fixed step)."""
+    over = {"ode_method": method} if step is None else {"ode_method": method, "ode_step": step}
+    other = PCM(dataclasses.replace(model.cfg, **over), model.embed.agents.history_steps,
+                model.decoder.future_steps)
+    other.load_state_dict(model.state_dict())
+    return other.eval()
+
+
+def _solver_label(cfg) -> str:
+    if cfg.ode_method == "dopri5":
+        return f"dopri5 rtol={cfg.ode_rtol:g} atol={cfg.ode_atol:g}"
+    return f"{cfg.ode_method} dt={cfg.ode_step:g} s"
+
+
+def _bench_models(presets: dict[str, Config], repeats: int, warmup: int) -> dict:
+    from pcm_lite.baselines import CTRV, ConstantVelocity
+
+    rows = {}
+    for size, cfg in presets.items():
+        batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
+        for name in ("pcm", "wayformer"):
+            torch.manual_seed(0)
+            model = build_model(name, cfg).eval()
+            with torch.inference_mode():
+                stats = time_call(lambda m=model, b=batch: m(b), repeats, warmup)
+            ode = model.decoder.ode
+            label = f"PCM {size}" if name == "pcm" else f"Wayformer-lite {size}"
+            rows[label] = dict(stats, params=count_parameters(model), nfe=ode.nfe if ode is not None else 0,
+                               solver=_solver_label(model.cfg) if ode is not None else "-",
+                               goal_ms=GOALS_MS[size] if name == "pcm" else None)
+    batch = random_batch(presets["lite"].features, 1, torch.Generator().manual_seed(0))
+    for label, base in (("ConstantVelocity", ConstantVelocity()), ("CTRV", CTRV())):
+        with torch.inference_mode():
+            stats = time_call(lambda m=base, b=batch: m(b), repeats, warmup)
+        rows[label] = dict(stats, params=0, nfe=0, solver="-", goal_ms=None)
+    return rows
+
+
+def _bench_solvers(presets: dict[str, Config], repeats: int, warmup: int) -> dict:
+    out = {}
+    for size, cfg in presets.items():
+        torch.manual_seed(0)
+        base = build_model("pcm", cfg).eval()
+        batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
+        ref_ode = _with_method(base, "dopri5").decoder.ode
+        ref_ode.cfg = dataclasses.replace(ref_ode.cfg, ode_rtol=1e-7, ode_atol=1e-7)
+        with torch.inference_mode():
+            ref = ref_ode(batch.state0)
+        rows = {}
+        for method, step in METHODS:
+            model = _with_method(base, method, step)
+            ode = model.decoder.ode
+            with torch.inference_mode():
+                roll = time_call(lambda o=ode, s=batch.state0: o(s), repeats, warmup)
+                nfe = ode.nfe
+                err = float((ode(batch.state0)[..., :2] - ref[..., :2]).norm(dim=-1).max())
+                full = time_call(lambda m=model, b=batch: m(b), repeats, warmup)
+            rows[_solver_label(model.cfg)] = {"nfe": nfe, "rollout_ms": roll["median_ms"],
+                                              "model_ms": full["median_ms"], "max_err_m": err}
+        out[size] = {"reference_nfe": ref_ode.nfe, "methods": rows}
+    return out
+
+
+def _bench_loop(presets: dict[str, Config], repeats: int, warmup: int) -> dict:
+    out = {}
+    for size, cfg in presets.items():
+        torch.manual_seed(0)
+        ode = build_model("pcm", cfg).eval().decoder.ode
+        s0 = random_batch(cfg.features, 1, torch.Generator().manual_seed(0)).state0
+        with torch.inference_mode():
+            fns = [lambda o=ode, s=s0: o(s), lambda o=ode, s=s0: o.forward_loop(s)]
+            batched, loop = (r["median_ms"] for r in time_calls(fns, repeats, warmup))
+            same = bool(torch.allclose(ode(s0), ode.forward_loop(s0), atol=1e-4))
+        out[size] = {"solver": _solver_label(cfg.model), "batched_ms": batched, "loop_ms": loop,
+                     "speedup": loop / batched, "same_result": same}
+    return out
+
+
+def run(args) -> dict:
+    """Run the three latency benchmarks, print their tables, return the numbers as a dict."""
+    threads = int(getattr(args, "threads", 2) or 2)
+    torch.set_num_threads(threads)
+    quick = bool(getattr(args, "quick", False))
+    repeats = int(getattr(args, "repeats", None) or (10 if quick else 50))
+    warmup = 2 if quick else 5
+    presets = {"lite": lite(), "paper": paper()}
+    print(f"latency at batch 1 on CPU: torch {torch.__version__}, {threads} thread(s), "
+          f"{platform.processor() or platform.machine()}; {warmup} warm-up + {repeats} timed calls, median")
+
+    models = _bench_models(presets, repeats, warmup)
+    print(f"\n{'model':<22}{'params':>12}  {'solver':<31}{'NFE':>5}{'median ms':>11}{'min ms':>8}"
+          f"{'p90 ms':>8}  goal")
+    for label, r in models.items():
+        goal = ""
+        if r["goal_ms"] is not None:
+            ok = "met" if r["median_ms"] <= r["goal_ms"] else "MISSED"
+            goal = f"<= {r['goal_ms']:g} ms: {ok}"
+        print(f"{label:<22}{r['params']:>12,}  {r['solver']:<31}{r['nfe']:>5}{r['median_ms']:>11.2f}"
+              f"{r['min_ms']:>8.2f}{r['p90_ms']:>8.2f}  {goal}")
+    print("(paper goal = the paper's 37.23 ms on an RTX A5000 GPU, Table V; weights are untrained)")
+
+    solvers = _bench_solvers(presets, max(3, repeats // 5), warmup)
+    for size, s in solvers.items():
+        print(f"\nODE solvers, {size} weights (reference dopri5 rtol=atol=1e-7: {s['reference_nfe']} NFE)")
+        print(f"{'solver':<31}{'NFE/rollout':>12}{'rollout ms':>12}{'model ms':>10}{'max err m':>11}")
+        for label, r in s["methods"].items():
+            print(f"{label:<31}{r['nfe']:>12}{r['rollout_ms']:>12.2f}{r['model_ms']:>10.2f}"
+                  f"{r['max_err_m']:>11.4f}")
+
+    loop = _bench_loop(presets, max(3, repeats // 5), warmup)
+    print(f"\n{'batched modes vs loop':<22}  {'solver':<31}{'batched ms':>11}{'loop ms':>9}{'speed-up':>10}")
+    for size, r in loop.items():
+        print(f"{size:<22}  {r['solver']:<31}{r['batched_ms']:>11.2f}{r['loop_ms']:>9.2f}"
+              f"{r['speedup']:>9.2f}x" + ("" if r["same_result"] else "  (results differ!)"))
+    return {"threads": threads, "repeats": repeats, "models": models, "solvers": solvers,
+            "batched_vs_loop": loop}
