@@ -38,7 +38,7 @@ __all__ = [
 
 LENGTH = 81  #: T: 20 past + current + 60 future steps
 CURRENT = 20  #: ``current_time_index``
-WARMUP = 20  #: simulated steps before the first recorded one (traffic settles)
+WARMUP = 12  #: simulated steps before the first recorded one (traffic settles)
 MAP_HALF = 100.0  #: the written map and the valid region: the square |x|, |y| <= MAP_HALF (local frame)
 SIM_MARGIN = 40.0  #: simulated beyond the written map, so that traffic flows in and out
 MAX_ATTEMPTS = 25  #: layout / scene draws before giving up

@@ -270,77 +270,82 @@ def simulate(
     n_p = peds.n if peds is not None else 0
     ped_xy, ped_th = np.zeros((n_p, n_steps, 2)), np.zeros((n_p, n_steps))
     dts = DT / SUBSTEPS
+    any_allway = bool(net.allway.any())
+    path_x, path_y, tg_x, tg_y = path[..., 0], path[..., 1], tg[..., 0], tg[..., 1]
     for t in range(n_steps):
-        # progress along the route: project the rear axle on the path (two Newton steps)
-        for _ in range(2):
-            k = _clip(s.astype(int), 0, P - 2)
-            f = s - k
-            px = path[ar, k, 0] + f * (path[ar, k + 1, 0] - path[ar, k, 0])
-            py = path[ar, k, 1] + f * (path[ar, k + 1, 1] - path[ar, k, 1])
-            s = _clip(s + (x - px) * tg[ar, k, 0] + (y - py) * tg[ar, k, 1], 0.0, P - 2.0)
+        # progress along the route: project the rear axle on the path (one Newton step; drivers stay close)
+        k = _clip(s.astype(int), 0, P - 2)
+        f = s - k
+        px = path_x[ar, k] + f * (path_x[ar, k + 1] - path_x[ar, k])
+        py = path_y[ar, k] + f * (path_y[ar, k + 1] - path_y[ar, k])
+        s = _clip(s + (x - px) * tg_x[ar, k] + (y - py) * tg_y[ar, k], 0.0, P - 2.0)
         k = s.astype(int)
-        # leader on the route: other agents on lanes that lie ahead on my route
+        # leader on the route: other agents on lanes that lie ahead on my route (FAR: lane not on my route)
         lj = lane_at[ar, k]
-        local = s - M[ar, lj]  # (N,) arc of j on its current lane
-        pos = M[:, lj] + local[None, :]  # (N, N) j's rear axle in i's route coordinates
-        rel = pos - s[:, None]
-        ok = (M[:, lj] > FAR / 2) & (rel > 0.1) & (rel < 100.0) & active[None, :] & ~eye
-        gap = np.where(ok, rel + rear_off[None, :] - front_off[:, None], np.inf)
+        own = np.where(
+            lj < n_l, M[ar, lj], 0.0
+        )  # j's arc where its current lane starts (0 off the lane graph)
+        rel = M[:, lj] + (s - own - s[:, None])  # (N, N) j's rear axle ahead of mine along my route
+        ok = (rel > 0.1) & (rel < 100.0) & (active[None, :] & ~eye)
+        gap = np.where(ok, rel + rear_off[None, :], np.inf)
         jl = np.argmin(gap, axis=1)
-        g_lead = gap[ar, jl]
+        g_lead = gap[ar, jl] - front_off
+        if t == 0:  # start near the IDM equilibrium behind the leader (no braking transient)
+            v = np.minimum(v, np.maximum(g_lead - s0, 0.0) / T_h)
         v_lead = v[jl]
         # dormant agents enter when their entry is clear
         if not active.all():
             wake = ~active & (t * DT >= par["t_spawn"]) & (g_lead > 12.0)
-            twin = wake[None, :] & lower & (start_lane[:, None] == start_lane[None, :])
-            active |= wake & ~twin.any(axis=1)  # one entry per lane and step
+            if wake.any():
+                twin = wake[None, :] & lower & (start_lane[:, None] == start_lane[None, :])
+                active |= wake & ~twin.any(axis=1)  # one entry per lane and step
         # junction right of way
-        g = (gate_e < (s + rear_off)[:, None]).sum(axis=1).clip(max=G - 1)
+        g = np.minimum((gate_e < (s + rear_off)[:, None]).sum(axis=1), G - 1)
         new_gate = g != g_prev
-        committed[new_gate], stopped_at[new_gate], waited[new_gate] = False, np.inf, 0.0
-        g_prev = g
-        gc = gate_c[ar, g]
-        d = gate_s[ar, g] - (s + front_off)  # front bumper to the stop line
-        inside = (d <= 0.0) & active & (gc < n_l)
-        appr = (d > 0.0) & (d < 110.0) & active & (gc < n_l)
-        stop_req = net.must_stop[gc]
-        just_stopped = appr & (d < 4.0) & (v < 0.3) & ~np.isfinite(stopped_at)
-        stopped_at[just_stopped] = t
         if t == 0 or new_gate.any():  # the (N, N) gathers only change when someone passes a junction
+            committed[new_gate], stopped_at[new_gate], waited[new_gate] = False, np.inf, 0.0
+            gc = gate_c[ar, g]
             ch = np.flatnonzero(new_gate) if t else ar
-            conf[ch, :], conf[:, ch] = (
-                net.conflict[gc[ch, None], gc[None, :]],
-                net.conflict[gc[:, None], gc[None, ch]],
-            )
-            prio[ch, :], prio[:, ch] = (
-                net.priority[gc[ch, None], gc[None, :]],
-                net.priority[gc[:, None], gc[None, ch]],
-            )
+            conf[ch, :], conf[:, ch] = net.conflict[gc[ch, None], gc], net.conflict[gc[:, None], gc[ch]]
+            prio[ch, :], prio[:, ch] = net.priority[gc[ch, None], gc], net.priority[gc[:, None], gc[ch]]
             conf &= ~eye
+            conf_prio = conf & prio
+            gs, stop_req, has_gate = gate_s[ar, g], net.must_stop[gc], gc < n_l
+            aw = net.allway[gc]
+        g_prev = g
+        d = gs - (s + front_off)  # front bumper to the stop line
+        live = active & has_gate
+        inside = (d <= 0.0) & live
+        appr = (d > 0.0) & (d < 110.0) & live
+        stopped = np.isfinite(stopped_at)
+        just_stopped = appr & (d < 4.0) & (v < 0.3) & ~stopped
+        if just_stopped.any():
+            stopped_at[just_stopped] = t
+            stopped = stopped | just_stopped
         eta = d / np.maximum(v, 1.0)
-        aw = net.allway[gc]
-        waiting_first = np.isfinite(stopped_at)[None, :] & (stopped_at[None, :] < stopped_at[:, None])
-        block = conf & (
-            inside[None, :]
-            | np.where(
-                aw[:, None],
-                appr[None, :] & waiting_first,
-                appr[None, :] & prio & (eta[None, :] < gap_acc[:, None]),
-            )
-        )
+        # blocked by a conflicting movement inside, or by one with priority arriving within my gap
+        a_idx = np.flatnonzero(appr)
+        blocked = (conf_prio[:, a_idx] & (eta[a_idx][None, :] < gap_acc[:, None])).any(axis=1)
+        if any_allway and aw.any():  # all-way stops: whoever stopped first goes first
+            w_idx = np.flatnonzero(appr & stopped)
+            fcfs = (conf[:, w_idx] & (stopped_at[w_idx][None, :] < stopped_at[:, None])).any(axis=1)
+            blocked = np.where(aw, fcfs, blocked)
+        busy = conf[:, np.flatnonzero(inside | (committed & appr))].any(axis=1)
         waited = np.where(appr & (v < 0.5) & (d < 12.0), waited + DT, waited)
         impatient = appr & (waited > patience)
-        first = impatient[None, :] & (
-            (waited[None, :] > waited[:, None]) | ((waited[None, :] == waited[:, None]) & lower)
-        )
-        busy = conf & (inside | (committed & appr))[None, :]
-        permitted = (~block.any(axis=1) | (impatient & ~(conf & first).any(axis=1))) & ~busy.any(axis=1)
-        permitted &= ~stop_req | np.isfinite(stopped_at)
+        if impatient.any():  # long waits (right-before-left deadlocks): the longest waiter goes
+            i_idx = np.flatnonzero(impatient)
+            wi = waited[i_idx][None, :]
+            first = (wi > waited[:, None]) | ((wi == waited[:, None]) & lower[:, i_idx])
+            blocked &= ~(impatient & ~(conf[:, i_idx] & first).any(axis=1))
+        permitted = ~blocked & ~busy & (~stop_req | stopped)
         # ties (two conflicting drivers cleared in the same step): the lower index goes first
-        permitted &= ~(conf & (appr & permitted & ~committed)[None, :] & lower).any(axis=1) | committed
+        c_idx = np.flatnonzero(appr & permitted & ~committed)
+        if len(c_idx):
+            permitted &= ~(conf[:, c_idx] & lower[:, c_idx]).any(axis=1) | committed
         committed |= appr & permitted & (d < np.maximum(3.0, v * v / (2 * b_c) + 2.0))
         closed = appr & ~committed & ~permitted
-        stop_now = appr & stop_req & ~np.isfinite(stopped_at)
+        stop_now = appr & stop_req & ~stopped
         g_gate = np.where(closed | stop_now, d + s0 - 0.5, np.inf)
         if trace is not None:
             trace.append(
@@ -351,6 +356,7 @@ def simulate(
                     committed=committed.copy(),
                     closed=closed.copy(),
                     lead_gap=g_lead.copy(),
+                    lead_j=jl.copy(),
                     v=v.copy(),
                 )
             )
@@ -362,6 +368,8 @@ def simulate(
             dcw = arcs - 1.5 - (s + front_off)[:, None]
             hit = occ[ids] & (dcw > -0.5)
             g_cw = np.where(hit, dcw + s0[:, None], np.inf).min(axis=1)
+        if trace is not None:
+            trace[-1].update(g_gate=g_gate.copy(), g_cw=g_cw.copy())
         # IDM
         v0 = np.maximum(env[ar, k], 0.5)
         r = v / v0
