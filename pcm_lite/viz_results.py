@@ -62,7 +62,8 @@ def plot_loss_curves(histories: dict[str, list[dict]], path=None):
         c = METHOD_COLORS.get(name)
         axes[0].plot(ep, [h.get("train_loss", np.nan) for h in hist], marker="o", label=name, color=c)
         axes[1].plot(ep, [h.get("val_minFDE6", np.nan) for h in hist], marker="o", label=name, color=c)
-    axes[0].set(xlabel="epoch", ylabel="training loss (Eq. 7)", title="training loss")
+    axes[0].set(xlabel="epoch", ylabel="training loss (Eq. 7, symlog)", title="training loss")
+    axes[0].set_yscale("symlog", linthresh=10.0)  # the GMM NLL goes negative once sigma shrinks
     axes[1].set(xlabel="epoch", ylabel="minFDE6 (m)", title="validation minFDE6 (source city)")
     axes[0].legend()
     fig.tight_layout()
