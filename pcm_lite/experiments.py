@@ -77,7 +77,7 @@ class Plan:
     folders: dict | None = None  #: {city or dataset: {"train": folder, "test": folder}} for data="folders"
     n_train: int = 0
     n_test: int = 0
-    data_seed: int = 1000
+    data_seed: int = 1000  #: generator seed of the train split; the test split uses data_seed + 1 (disjoint)
     preset: str = "lite"
     model_overrides: dict = field(default_factory=dict)
     feature_overrides: dict = field(default_factory=dict)
@@ -210,13 +210,14 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
     base = workdir if workdir is not None else paths.cache_dir() / "reproduce_data"
     out = {}
     for c in cities:
-        folder = Path(base) / f"{c}_n{plan.n_train}-{plan.n_test}_seed{plan.data_seed}"
-        for split, n in (("train", plan.n_train), ("test", plan.n_test)):
+        folder = Path(base) / f"{c}_n{plan.n_train}-{plan.n_test}_seeds{plan.data_seed}-{plan.data_seed + 1}"
+        splits = (("train", plan.n_train, plan.data_seed), ("test", plan.n_test, plan.data_seed + 1))
+        for split, n, seed in splits:
             db = folder / split
             if not _has_db(db):
                 if db.exists():
                     shutil.rmtree(db)
-                make_dataset(db, c, n, plan.data_seed, split=split)
+                make_dataset(db, c, n, seed, split=split)  # disjoint seeds: no test scene is a train scene
         out[c] = {"train": folder / "train", "test": folder / "test"}
     return out
 
