@@ -1,0 +1,185 @@
+"""``pcm-lite course {student,run,check,verify,nbgrader}``: instructor tools for the notebooks.
+
+Examples::
+
+    pcm-lite course student --out /tmp/student         # student version of every notebook
+    pcm-lite course run --only 00 -p SEED 1             # papermill run with a non-default parameter
+    pcm-lite course run                                 # every notebook; updates notebooks/manifest.json
+    pcm-lite course run --sweep                         # notebook 09 over the k and lambda grids -> one table
+    pcm-lite course check                               # hygiene + drift report
+    pcm-lite course verify --only 00                    # checks fail on the stubs, pass with the solutions
+    pcm-lite course grade submissions/*.ipynb           # run students' notebooks, score their check cells
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "instructor tools: build the student version, run every notebook"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Sub-commands ``student``, ``run``, ``check``, ``verify``, ``grade``, ``nbgrader``."""
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--notebooks", default=None, help="folder of NN_*.ipynb (default: the repo's notebooks/)"
+        )
+        p.add_argument("--only", nargs="+", default=None, metavar="NN", help="only these notebook numbers")
+
+    p = sub.add_parser("student", help="build the student version (stubs, no instructor cells, no outputs)")
+    common(p)
+    p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser("run", help="re-run notebooks with papermill; time them; update the manifest")
+    common(p)
+    p.add_argument("--out", default=None, help="output folder (default: results/course_run)")
+    p.add_argument(
+        "-p",
+        "--parameter",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("NAME", "VALUE"),
+        help="override a parameter (value parsed as a Python literal, else a string)",
+    )
+    p.add_argument("--cwd", default=None, help="kernel working directory (default: each notebook's folder)")
+    p.add_argument("--timeout", type=int, default=None, help="per-cell timeout in seconds")
+    p.add_argument("--no-manifest", action="store_true", help="do not update notebooks/manifest.json")
+    p.add_argument("--sweep", action="store_true", help="run notebook 09 over the k and lambda grids instead")
+    p.add_argument("--k", nargs="+", type=float, default=None, help="k values for --sweep")
+    p.add_argument("--lambdas", nargs="+", type=float, default=None, help="lambda values for --sweep")
+    p.add_argument(
+        "--grid", action="store_true", help="--sweep the full k x lambda grid (default: one at a time)"
+    )
+
+    p = sub.add_parser("check", help="hygiene and drift report of every notebook")
+    common(p)
+
+    p = sub.add_parser("verify", help="prove each check cell fails on the stub and passes with the solution")
+    common(p)
+    p.add_argument("--timeout", type=int, default=None, help="per-cell timeout in seconds")
+
+    p = sub.add_parser("grade", help="run notebooks (e.g. student submissions) and score their check cells")
+    p.add_argument("files", nargs="+", help="notebooks to grade")
+    p.add_argument("--timeout", type=int, default=None, help="per-cell timeout in seconds")
+
+    p = sub.add_parser("nbgrader", help="write instructor copies with nbgrader cell metadata")
+    common(p)
+    p.add_argument("--out", required=True, help="output folder (e.g. source/<assignment>)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Dispatch to the chosen action; return the exit code."""
+    from pcm_lite import course
+
+    if args.action == "grade":
+        for f in args.files:
+            rows = course.grade(f, timeout=args.timeout or course.CELL_TIMEOUT_S)
+            print(f"{f}: {sum(r['passed'] for r in rows)}/{len(rows)} checks passed")
+            for r in rows:
+                print(f"  cell {r['cell']}: {'passed' if r['passed'] else 'FAILED ' + r['error']}")
+        return 0
+
+    nbs = course.list_notebooks(args.notebooks, args.only)
+    if not nbs and not getattr(args, "sweep", False):
+        print(f"no notebooks {args.only or ''} in {args.notebooks or course.notebooks_dir()}")
+        return 1
+
+    if args.action == "student":
+        for p in course.build_student(args.out, nbs):
+            print(f"wrote {p}")
+        return 0
+
+    if args.action == "nbgrader":
+        out = Path(args.out)
+        for src in nbs:
+            print(f"wrote {course.save(course.nbgrader_notebook(course.load(src)), out / src.name)}")
+        return 0
+
+    if args.action == "check":
+        bad = 0
+        for p in nbs:
+            probs = course.hygiene_problems(p)
+            probs["drift"] = course.drift_problems(p)
+            n = sum(len(v) for v in probs.values())
+            bad += bool(n)
+            size = p.stat().st_size / 1000
+            print(
+                f"{p.name}: {'OK' if not n else f'{n} problem(s)'} ({size:.0f} KB, "
+                f"{len(course.exercise_pairs(course.load(p)))} exercises, "
+                f"{len(course.markers_of(course.load(p)))} drift markers)"
+            )
+            for k, v in probs.items():
+                for msg in v:
+                    print(f"  [{k}] {msg}")
+        man = course.load_manifest()
+        listed = {e["notebook"] for e in man.get("notebooks", [])}
+        for p in nbs:
+            if p.name not in listed:
+                print(
+                    f"  [manifest] {p.name} has no measured time: "
+                    f"run `pcm-lite course run --only {p.name[:2]}`"
+                )
+        return 1 if bad else 0
+
+    if args.action == "verify":
+        failed = 0
+        for p in nbs:
+            rep = course.verify_exercises(p, timeout=args.timeout or course.CELL_TIMEOUT_S)
+            print(rep.summary())
+            failed += not rep.ok
+        return 1 if failed else 0
+
+    # run
+    params = {name: course.parse_value(value) for name, value in args.parameter}
+    out = Path(args.out) if args.out else course.paths.results_dir() / "course_run"
+    timeout = args.timeout or course.CELL_TIMEOUT_S
+    if args.sweep:
+        try:
+            course.sweep(
+                out / "sweep",
+                ks=args.k or course.SWEEP_K_GRID,
+                lambdas=args.lambdas or course.SWEEP_LAMBDA_GRID,
+                parameters=params,
+                grid=args.grid,
+                folder=args.notebooks,
+                cwd=args.cwd,
+                timeout=timeout,
+            )
+        except (FileNotFoundError, ValueError) as err:
+            print(f"sweep: {err}")
+            return 1
+        print(f"table: {out / 'sweep' / 'sweep.csv'}")
+        return 0
+    try:
+        records = course.run_notebooks(
+            out, args.only, params, cwd=args.cwd, folder=args.notebooks, timeout=timeout
+        )
+    except (FileNotFoundError, ValueError) as err:
+        print(f"run: {err}")
+        return 1
+    rows = [
+        {
+            "notebook": r.notebook,
+            "seconds": r.seconds,
+            "ok": r.ok,
+            "parameters": ", ".join(f"{k}={v!r}" for k, v in r.overrides.items()) or "defaults",
+        }
+        for r in records
+    ]
+    print(course.format_table(rows))
+    import json
+
+    (out / "manifest.json").write_text(
+        json.dumps([r.__dict__ for r in records], indent=2, default=str) + "\n"
+    )
+    if not args.no_manifest and args.notebooks is None:
+        if any(r.overrides for r in records):
+            print("notebooks/manifest.json not updated (it records default-parameter runs only)")
+        else:
+            man = course.update_manifest(records)
+            print(f"updated {course.manifest_path()} (total {man['total_seconds']} s)")
+    return 0 if all(r.ok for r in records) else 1

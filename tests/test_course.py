@@ -1,0 +1,466 @@
+"""Tests of the course tooling (pcm_lite/course.py, ``pcm-lite course``): authoring, hygiene, drift, student
+builder, exercise verification, papermill runs, sweep and manifest. The notebooks themselves are tested in
+tests/test_notebooks.py."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import nbformat
+import pytest
+
+from pcm_lite import course
+from pcm_lite.course import code, md, new_notebook, save
+
+TITLE = md("""
+# 99 · A test notebook
+
+**Learning goals**: none. **Prerequisites**: none. **Paper**: none. **Run time**: 1 s.
+""")
+ENDING = md("## Summary\n\nDone.\n\n## Further reading\n\nNothing.")
+
+
+def good_cells(extra=()):
+    """A small notebook that passes every hygiene check (two exercises)."""
+    return [
+        TITLE,
+        code(
+            "import math\nseed_everything = set_threads = lambda *args: None  # stand-ins: no torch import"
+        ),
+        code("SEED = 0  # seed\nFULL = False  # paper scale\nN = 3  # size", tags=["parameters"]),
+        code("seed_everything(SEED)\nset_threads(1)"),
+        md("Exercise 1"),
+        code(
+            "def double(x):\n    ### BEGIN SOLUTION\n    return 2 * x\n    ### END SOLUTION",
+            tags=["solution"],
+        ),
+        code('assert double(N) == 6, "double(3) should be 6"', tags=["check"]),
+        md("Instructor only", tags=["instructor"]),
+        code("### BEGIN SOLUTION\ntotal = N + 1\n### END SOLUTION\nprint(total)", tags=["solution"]),
+        code('assert total == 4, f"N + 1 is 4, got {total}"', tags=["check"]),
+        *extra,
+        ENDING,
+    ]
+
+
+def write(tmp_path, cells, name="99_test.ipynb"):
+    return save(new_notebook(cells), tmp_path / name)
+
+
+def cli(capsys, *args):
+    """Run ``pcm-lite <args>`` in this process; return (returncode, printed output)."""
+    from pcm_lite.cli import main
+
+    capsys.readouterr()
+    rc = main(list(args))
+    captured = capsys.readouterr()
+    return rc, captured.out + captured.err
+
+
+# ---------------------------------------------------------------------------------------------------------
+# authoring and stubs
+
+
+def test_save_strips_sets_kernel_and_stable_ids(tmp_path):
+    nb = new_notebook(good_cells())
+    nb.cells[1].outputs = [nbformat.v4.new_output("stream", text="hi")]
+    nb.cells[1].execution_count = 3
+    nb.cells[1].metadata["collapsed"] = True
+    p1 = save(nb, tmp_path / "a.ipynb")
+    p2 = save(nb, tmp_path / "b.ipynb")
+    assert p1.read_text() == p2.read_text(), "saving the same cells twice must give identical files"
+    out = course.load(p1)
+    nbformat.validate(out)
+    assert out.metadata.kernelspec.name == "python3"
+    assert out.cells[1].outputs == [] and out.cells[1].execution_count is None
+    assert out.cells[1].metadata == {}, "only tags survive in cell metadata"
+    assert len({c.id for c in out.cells}) == len(out.cells), "cell ids must be unique"
+
+
+def test_stub_source_follows_nbgrader():
+    src = textwrap.dedent("""\
+        import math
+        def f(x):
+            y = x + 1
+            ### BEGIN SOLUTION
+            return y * 2
+            ### END SOLUTION
+        z = 1
+        ### BEGIN SOLUTION
+        z = f(z)
+        ### END SOLUTION
+        print(z)""")
+    stub = course.stub_source(src)
+    assert "BEGIN SOLUTION" not in stub and "return y * 2" not in stub and "z = f(z)" not in stub
+    assert "    # YOUR CODE HERE\n    raise NotImplementedError()" in stub, "stub indented like its delimiter"
+    assert stub.startswith("import math\ndef f(x):\n    y = x + 1\n"), "code before the region is kept"
+    assert stub.rstrip().endswith("print(z)") and "z = 1" in stub, "code after the region is kept"
+    assert stub.count("raise NotImplementedError()") == 2
+    compile(stub, "<stub>", "exec")
+    for bad in (
+        "### BEGIN SOLUTION\nx = 1",
+        "x = 1\n### END SOLUTION",
+        "x = 1",
+        "### BEGIN SOLUTION\n### BEGIN SOLUTION\n### END SOLUTION",
+    ):
+        with pytest.raises(ValueError):
+            course.stub_source(bad)
+
+
+def test_student_notebook_replaces_drops_strips_and_tags(tmp_path):
+    nb = new_notebook(good_cells())
+    nb.cells[5].outputs = [nbformat.v4.new_output("stream", text="old output")]
+    nb.cells[5].execution_count = 7
+    before = json.dumps(nb, sort_keys=True)
+    st = course.student_notebook(nb)
+    assert json.dumps(nb, sort_keys=True) == before, "the instructor notebook must not be modified"
+    text = "\n".join(c.source for c in st.cells)
+    assert "BEGIN SOLUTION" not in text and "return 2 * x" not in text and "total = N + 1" not in text
+    assert text.count("# YOUR CODE HERE\n    raise NotImplementedError()") == 1, "indented inside the def"
+    assert text.count("# YOUR CODE HERE\nraise NotImplementedError()\nprint(total)") == 1, (
+        "code after is kept"
+    )
+    assert "Instructor only" not in text, "instructor cells are dropped"
+    assert len(st.cells) == len(nb.cells) - 1
+    assert all(
+        c.get("outputs", []) == [] and c.get("execution_count") is None
+        for c in st.cells
+        if c.cell_type == "code"
+    )
+    for c in st.cells:
+        tags = course.tags_of(c)
+        if "solution" in tags or "check" in tags:
+            assert "raises-exception" in tags, f"stub and check cells carry raises-exception: {c.source[:40]}"
+        else:
+            assert "raises-exception" not in tags
+
+
+def test_build_student_on_repo_notebooks(tmp_path):
+    written = course.build_student(tmp_path)
+    assert [p.name for p in written] == [p.name for p in course.list_notebooks()]
+    for p, src in zip(written, course.list_notebooks()):
+        st, orig = course.load(p), course.load(src)
+        n_solutions = sum("solution" in course.tags_of(c) for c in orig.cells)
+        joined = "\n".join(c.source for c in st.cells)
+        assert "### BEGIN SOLUTION" not in joined, p.name
+        assert joined.count("raise NotImplementedError()") >= n_solutions, p.name
+        assert not any("instructor" in course.tags_of(c) for c in st.cells), p.name
+        assert course.hygiene_problems(p)["outputs"] == [], p.name
+        assert st.metadata.kernelspec.name == "python3"
+
+
+def test_nbgrader_metadata():
+    nb = course.nbgrader_notebook(new_notebook(good_cells()))
+    meta = [c.metadata.get("nbgrader") for c in nb.cells]
+    sol = [m for m in meta if m and m["solution"]]
+    chk = [m for m in meta if m and m["grade"]]
+    assert len(sol) == 2 and len(chk) == 2 and all(m["points"] == 1 and m["locked"] for m in chk)
+    assert len({m["grade_id"] for m in meta if m}) == 4, "grade ids must be unique"
+    assert not any("Instructor only" in c.source for c in nb.cells)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# parameters, hygiene, drift
+
+
+def test_parse_parameters():
+    src = "SEED = 0  # s\nFULL: bool = False  # f\nSIZES = (1, -2.5, 'a')  # t\nD = {'k': [1, None]}  # d"
+    assert course.parse_parameters(src) == {
+        "SEED": 0,
+        "FULL": False,
+        "SIZES": (1, -2.5, "a"),
+        "D": {"k": [1, None]},
+    }
+    for bad in ("import os", "N = 2 * 3", "N = len('ab')", "A = B = 1", "x.y = 1", "N = (", "print(1)"):
+        with pytest.raises(ValueError):
+            course.parse_parameters(bad)
+    assert course.parse_value("0.5") == 0.5 and course.parse_value("True") is True
+    assert course.parse_value("some/dir") == "some/dir"
+
+
+def test_good_notebook_has_no_problems(tmp_path):
+    probs = course.hygiene_problems(write(tmp_path, good_cells()))
+    assert all(v == [] for v in probs.values()), probs
+
+
+def _mutate(cells, i, **kw):
+    cells = [c.copy() for c in cells]
+    c = nbformat.from_dict(json.loads(json.dumps(cells[i])))
+    for k, v in kw.items():
+        if k == "tags":
+            c.metadata["tags"] = v
+        else:
+            c[k] = v
+    cells[i] = c
+    return cells
+
+
+@pytest.mark.parametrize(
+    "check, cells",
+    [
+        ("parameters", _mutate(good_cells(), 2, source="SEED = 0  # s\nFULL = False  # f\nN = 1 + 2  # n")),
+        ("parameters", _mutate(good_cells(), 2, source="SEED = 0  # s\nFULL = False\n")),
+        ("parameters", _mutate(good_cells(), 2, source="SEED = 0  # s")),
+        ("parameters", _mutate(good_cells(), 3, tags=["parameters"])),
+        ("setup", _mutate(good_cells(), 3, source="set_threads(1)")),
+        ("exercises", _mutate(good_cells(), 6, tags=[])),  # solution without a check
+        ("exercises", _mutate(good_cells(), 5, source="def double(x):\n    return 2 * x")),  # no delimiters
+        ("exercises", _mutate(good_cells(), 6, source="assert double(N) == 6")),  # assert without a message
+        ("exercises", _mutate(good_cells(), 8, tags=[])),  # only one exercise left + stray delimiters
+        ("tags", _mutate(good_cells(), 1, tags=["solutions"])),
+        ("title", _mutate(good_cells(), 0, source="# 99 · title without the required words")),
+        (
+            "title",
+            _mutate(good_cells(), 0, source="Learning goals, prerequisites, paper, run time (no heading)"),
+        ),
+        ("ending", good_cells()[:-1]),
+        ("network", good_cells([code("import urllib.request")])),
+        ("network", good_cells([code("import requests as r")])),
+        ("network", good_cells([code("x = 'https://example.org/data.zip'")])),
+        ("network", good_cells([code("!pip install torch")])),
+        ("network", good_cells([code("%pip install torch")])),
+    ],
+)
+def test_each_hygiene_problem_is_found(tmp_path, check, cells):
+    probs = course.hygiene_problems(write(tmp_path, cells))
+    assert probs[check], f"{check} problem not detected: {probs}"
+
+
+def test_outputs_kernel_size_and_validity_are_found(tmp_path):
+    p = write(tmp_path, good_cells())
+    nb = json.loads(p.read_text())
+    nb["cells"][1]["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "x"}]
+    nb["cells"][1]["execution_count"] = 1
+    nb["metadata"]["kernelspec"]["name"] = "python2"
+    p.write_text(json.dumps(nb))
+    probs = course.hygiene_problems(p)
+    assert len(probs["outputs"]) == 2 and probs["kernel"]
+    big = write(tmp_path, good_cells([code("x = '" + "a" * course.MAX_NOTEBOOK_BYTES + "'")]), "99_big.ipynb")
+    assert course.hygiene_problems(big)["size"]
+    broken = tmp_path / "99_broken.ipynb"
+    broken.write_text("{not json")
+    assert course.hygiene_problems(broken)["valid"]
+
+
+def test_network_check_ignores_comments_and_markdown():
+    assert course.network_problems("x = 1  # data from https://example.org, see urllib docs") == []
+    assert course.network_problems("# import requests") == []
+    assert course.network_problems("requests_total = 3") == [], "a name that merely contains 'requests'"
+    assert course.network_problems("from http import client")
+
+
+def test_drift_detects_changes(tmp_path):
+    ok = course.source_cell("utils.check_close")
+    assert ok.source.startswith("# pcm_lite: utils.check_close\ndef check_close(")
+    drifted = code(ok.source.replace("rtol: float = 1e-5", "rtol: float = 1e-3"))
+    trailing = code("\n".join(ln + "   " for ln in ok.source.splitlines()) + "\n\n")
+    missing = code("# pcm_lite: utils.no_such_function\ndef no_such_function(): pass")
+    method = course.source_cell("config.Config.replace")
+    nb = new_notebook([ok, drifted, trailing, missing, method])
+    probs = course.drift_problems(nb)
+    assert len(probs) == 2, probs
+    assert probs[0].startswith("cell 1:") and "rtol" in probs[0], "the message shows the differing line"
+    assert probs[1].startswith("cell 3:") and "no_such_function" in probs[1]
+    assert course.markers_of(nb) == ["utils.check_close"] * 3 + [
+        "utils.no_such_function",
+        "config.Config.replace",
+    ]
+    with pytest.raises(LookupError):
+        course.object_source("no_such_module.f")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# verify_exercises and nbval on a small notebook
+
+
+def test_verify_exercises_finds_vacuous_and_failing_checks(tmp_path):
+    cells = good_cells(
+        [
+            md("Exercise 3: vacuous check (N existed before)"),
+            code("### BEGIN SOLUTION\nN = 3\n### END SOLUTION", tags=["solution"]),
+            code('assert N == 3, "N is 3"', tags=["check"]),
+            md("Exercise 4: wrong solution"),
+            code("### BEGIN SOLUTION\nfour = 5\n### END SOLUTION", tags=["solution"]),
+            code('assert four == 4, f"four is 4, got {four}"', tags=["check"]),
+            code("after = double(2)  # later cells still see the real solutions"),
+            code("1 / 0  # a broken ordinary cell is a problem"),
+        ]
+    )
+    rep = course.verify_exercises(write(tmp_path, cells))
+    assert [e.ok for e in rep.exercises] == [True, True, False, False], rep.summary()
+    e1, e2, e3, e4 = rep.exercises
+    assert e1.stub_error is None and e1.check_error_on_stub.startswith("NotImplementedError"), rep.summary()
+    assert e2.stub_error.startswith("NotImplementedError") and e2.check_error_on_stub.startswith("NameError")
+    assert e3.check_error_on_stub is None
+    assert e4.check_error_on_solution.startswith("AssertionError: four is 4, got 5")
+    assert not rep.ok and len(rep.problems) == 3 and "PASSES on the stub" in rep.problems[0]
+    assert "ZeroDivisionError" in rep.problems[2], rep.summary()
+
+
+def _nbval(*paths):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-rf",
+            "-p",
+            "no:cacheprovider",
+            "--nbval-lax",
+            f"--nbval-cell-timeout={course.CELL_TIMEOUT_S}",
+            *map(str, paths),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=paths[0].parent,
+        timeout=300,
+    )
+    return proc.returncode, proc.stdout[-4000:] + proc.stderr[-2000:]
+
+
+def test_student_version_passes_nbval_only_with_raises_exception(tmp_path):
+    """nbval --nbval-lax accepts the student version; without its raises-exception tags it fails (one run)."""
+    cells = good_cells([code("print(N * 2)  # a later cell that does not need the solutions")])
+    src = write(tmp_path, cells)
+    (st,) = course.build_student(tmp_path / "student", [src])
+    nb = course.load(st)
+    for c in nb.cells:
+        c.metadata["tags"] = [t for t in course.tags_of(c) if t != "raises-exception"]
+    untagged = save(nb, tmp_path / "student" / "98_untagged.ipynb")
+    rc, out = _nbval(st, untagged)
+    assert rc != 0 and "FAILED 98_untagged.ipynb::" in out and "NotImplementedError" in out, out
+    assert "FAILED 99_test.ipynb" not in out, f"student version fails under nbval --nbval-lax:\n{out}"
+    assert out.count("FAILED 98_untagged.ipynb::") == 3, "check 1, stub 2 and check 2 raise without the tags"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CLI, papermill, sweep, manifest
+
+
+def test_cli_check_and_student(tmp_path, capsys):
+    rc, out = cli(capsys, "course", "check", "--only", "00")
+    assert rc == 0 and "00_overview.ipynb: OK" in out, out
+    rc, out = cli(capsys, "course", "student", "--out", str(tmp_path), "--only", "00")
+    assert rc == 0 and (tmp_path / "00_overview.ipynb").is_file(), out
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    write(bad, good_cells()[:-1], "01_bad.ipynb")
+    rc, out = cli(capsys, "course", "check", "--notebooks", str(bad))
+    assert rc == 1 and "[ending]" in out, out
+    rc, out = cli(capsys, "course", "check", "--notebooks", str(tmp_path / "empty"))
+    assert rc == 1 and "no notebooks" in out
+
+
+def test_cli_run_with_non_default_parameters(tmp_path, capsys, monkeypatch):
+    """papermill runs notebook 00 with SEED = 1, N_CITIES = 1 elsewhere; the manifest is kept."""
+    manifest_before = course.manifest_path().read_text() if course.manifest_path().is_file() else None
+    monkeypatch.chdir(tmp_path)  # nothing may depend on the caller's working directory
+    rc, out = cli(
+        capsys,
+        "course",
+        "run",
+        "--only",
+        "00",
+        "-p",
+        "SEED",
+        "1",
+        "-p",
+        "N_CITIES",
+        "1",
+        "--out",
+        str(tmp_path),
+    )
+    assert rc == 0, out
+    nb = course.load(tmp_path / "00_overview.ipynb")
+    injected = [c for c in nb.cells if "injected-parameters" in course.tags_of(c)]
+    assert len(injected) == 1 and "SEED = 1" in injected[0].source and "N_CITIES = 1" in injected[0].source
+    assert not any(o.get("output_type") == "error" for c in nb.cells for o in c.get("outputs", []))
+    rec = json.loads((tmp_path / "manifest.json").read_text())
+    assert rec[0]["overrides"] == {"SEED": 1, "N_CITIES": 1} and rec[0]["seconds"] > 0
+    after = course.manifest_path().read_text() if course.manifest_path().is_file() else None
+    assert after == manifest_before, "a run with -p must not rewrite notebooks/manifest.json"
+    rc, out = cli(capsys, "course", "run", "--only", "00", "-p", "NO_SUCH_PARAM", "1", "--out", str(tmp_path))
+    assert rc == 1 and "NO_SUCH_PARAM" in out, out
+
+
+SWEEP_NB = [
+    md("# 09 · fake ablations\n\nLearning goals, prerequisites, paper, run time."),
+    code(
+        "import json",
+    ),
+    code(
+        "SEED = 0  # s\nFULL = False  # f\nK = 0.5  # k\nLAMBDA_DO = 1.0  # lambda\nRESULTS_JSON = ''  # out",
+        tags=["parameters"],
+    ),
+    code("if RESULTS_JSON:\n    open(RESULTS_JSON, 'w').write(json.dumps({'minADE6': K + 10 * LAMBDA_DO}))"),
+]
+
+
+def test_sweep_runs_notebook_09_over_k_and_lambda(tmp_path):
+    nbdir = tmp_path / "nbs"
+    write(nbdir, SWEEP_NB, "09_fake.ipynb")
+    rows = course.sweep(
+        tmp_path / "out", ks=(0.2, 0.5), lambdas=(0.0, 1.0), folder=nbdir, log=lambda *_: None
+    )
+    assert [(r["k"], r["lambda"]) for r in rows] == [(0.2, 1.0), (0.5, 1.0), (0.5, 0.0)]
+    for r in rows:
+        assert r["minADE6"] == pytest.approx(r["k"] + 10 * r["lambda"]), r
+    assert (tmp_path / "out" / "sweep.csv").read_text().startswith("k,lambda,minADE6,seconds")
+    assert len(course.sweep_points((1, 2), (3, 4, 5), 1, 3, grid=True)) == 6
+
+
+def test_sweep_without_notebook_09_or_its_parameters(tmp_path, capsys):
+    rc, out = cli(
+        capsys, "course", "run", "--sweep", "--notebooks", str(tmp_path), "--out", str(tmp_path / "o")
+    )
+    assert rc == 1 and "notebook 09" in out and "not in" in out, out
+    nb = [SWEEP_NB[0], SWEEP_NB[1], code("SEED = 0  # s\nFULL = False  # f", tags=["parameters"])]
+    write(tmp_path, nb, "09_fake.ipynb")
+    with pytest.raises(ValueError, match="LAMBDA_DO"):
+        course.sweep(tmp_path / "o", folder=tmp_path)
+
+
+def test_update_manifest(tmp_path):
+    nbdir = tmp_path / "nbs"
+    write(nbdir, good_cells(), "00_a.ipynb")
+    write(nbdir, good_cells(), "01_b.ipynb")
+    recs = [
+        course.RunRecord("00_a.ipynb", 2.5, {"SEED": 0}, {}, "x"),
+        course.RunRecord("01_b.ipynb", 3.0, {"SEED": 1}, {"SEED": 1}, "y"),  # overridden: not recorded
+        course.RunRecord("02_gone.ipynb", 1.0, {}, {}, "z"),
+    ]  # no such file: dropped
+    man = course.update_manifest(recs, tmp_path / "manifest.json", folder=nbdir)
+    assert [e["notebook"] for e in man["notebooks"]] == ["00_a.ipynb"] and man["total_seconds"] == 2.5
+    not_run = {e["notebook"] for e in man["NOT_RUN"]}
+    assert "02_bicycle_ode.ipynb" in not_run and "00_overview.ipynb" not in not_run
+    assert json.loads((tmp_path / "manifest.json").read_text()) == man
+
+
+def test_course_map():
+    assert [les.number for les in course.COURSE] == [f"{i:02d}" for i in range(11)]
+    table = course.course_map_markdown()
+    assert table.count("\n") == 12 and "III-D, Eq. (1)-(2)" in table and "`kinematics`" in table
+
+
+def test_grade_scores_check_cells(tmp_path, capsys):
+    src = write(tmp_path, good_cells())
+    (st,) = course.build_student(tmp_path / "student", [src])
+    rows = course.grade(st)
+    assert [r["passed"] for r in rows] == [False, False], rows
+    assert rows[0]["error"].startswith("NotImplementedError") and rows[1]["error"].startswith("NameError")
+    nb = course.load(st)  # a student solves exercise 2 only
+    nb.cells[7].source = "total = N + 1\nprint(total)"
+    save(nb, st)
+    rc, out = cli(capsys, "course", "grade", str(st))
+    assert rc == 0 and "1/2 checks passed" in out, out
+
+
+def test_readme_course_map_is_current():
+    readme = (course.notebooks_dir() / "README.md").read_text()
+    assert course.course_map_markdown() in readme, "paste course_map_markdown() into README"
+    nb00 = course.load(course.notebooks_dir() / "00_overview.ipynb")
+    assert any(course.course_map_markdown() in c.source for c in nb00.cells), "rebuild notebook 00"

@@ -1,0 +1,166 @@
+"""Every course notebook (``notebooks/NN_*.ipynb``, picked up as they are added): hygiene, drift, manifest,
+and -- marked ``notebooks`` -- execution: nbval on the instructor and the student versions, the stub/solution
+proof of every check cell, and notebook 10 on the real ScenarioNet data when it is present.
+
+Deselect the executions with ``-m "not notebooks"``; CI (``.ci/run`` -> ``python -m pytest``) runs them all.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+
+import pytest
+
+from pcm_lite import course, paths
+
+NOTEBOOKS = course.list_notebooks()
+IDS = [p.stem for p in NOTEBOOKS]
+CHECKS = list(course.hygiene_problems(NOTEBOOKS[0])) if NOTEBOOKS else []
+SCRIPTS = sorted((course.notebooks_dir() / "scripts").glob("[0-9][0-9]_*.py"))
+
+
+def test_there_are_notebooks():
+    assert NOTEBOOKS and NOTEBOOKS[0].name == "00_overview.ipynb", NOTEBOOKS
+    numbers = [p.name[:2] for p in NOTEBOOKS]
+    assert len(numbers) == len(set(numbers)), f"two notebooks share a number: {numbers}"
+    assert set(numbers) <= {les.number for les in course.COURSE}, "a notebook outside the course map"
+
+
+@pytest.mark.parametrize("check", CHECKS)
+@pytest.mark.parametrize("nb", NOTEBOOKS, ids=IDS)
+def test_hygiene(nb, check):
+    problems = course.hygiene_problems(nb)[check]
+    assert not problems, f"{nb.name} [{check}]:\n  " + "\n  ".join(problems)
+
+
+@pytest.mark.parametrize("nb", NOTEBOOKS, ids=IDS)
+def test_no_drift_from_package(nb):
+    problems = course.drift_problems(nb)
+    assert not problems, f"{nb.name}: teaching cells differ from pcm_lite:\n  " + "\n  ".join(problems)
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=[s.stem for s in SCRIPTS])
+def test_build_script_in_sync(script):
+    """A notebook built from ``notebooks/scripts/NN_*.py`` must equal what the script builds now."""
+    target = course.notebooks_dir() / f"{script.stem}.ipynb"
+    assert target.is_file(), f"{script.name} builds {target.name}, which is not committed"
+    spec = importlib.util.spec_from_file_location(f"build_{script.stem}", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    built = course.strip(mod.build())
+    have = course.load(target)
+    want_cells = [(c.cell_type, c.source, course.tags_of(c)) for c in built.cells]
+    have_cells = [(c.cell_type, c.source, course.tags_of(c)) for c in have.cells]
+    diff = next((i for i, (a, b) in enumerate(zip(want_cells, have_cells)) if a != b), None)
+    assert want_cells == have_cells, (
+        f"{target.name} differs from {script.name} (first at cell {diff}, {len(have_cells)} vs "
+        f"{len(want_cells)} cells): run `python notebooks/scripts/{script.name}`"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# manifest
+
+
+def test_manifest_lists_every_notebook():
+    man = course.load_manifest()
+    timed = {e["notebook"]: e for e in man["notebooks"]}
+    skipped = {e["notebook"]: e["reason"] for e in man["NOT_RUN"]}
+    for nb in NOTEBOOKS:
+        if nb.name in skipped:
+            assert skipped[nb.name].strip(), f"{nb.name} is in NOT_RUN without a reason"
+            continue
+        assert nb.name in timed, (
+            f"{nb.name} has no measured run time: run `pcm-lite course run --only {nb.name[:2]}`"
+        )
+        entry = timed[nb.name]
+        assert entry["seconds"] > 0
+        assert entry["parameters"] == course.parameters_of(course.load(nb), nb.name), (
+            f"{nb.name}: defaults changed since it was timed: run `pcm-lite course run --only {nb.name[:2]}`"
+        )
+    stale = set(timed) - {nb.name for nb in NOTEBOOKS}
+    assert not stale, f"manifest lists notebooks that do not exist: {stale}"
+
+
+def test_manifest_within_budget():
+    man = course.load_manifest()
+    slow = {e["notebook"]: e["seconds"] for e in man["notebooks"] if e["seconds"] > course.NOTEBOOK_BUDGET_S}
+    assert not slow, f"notebooks over {course.NOTEBOOK_BUDGET_S} s with default parameters: {slow}"
+    total = sum(e["seconds"] for e in man["notebooks"])
+    assert course.CI_PASSES * total <= course.CI_NOTEBOOK_BUDGET_S, (
+        f"CI runs each notebook {course.CI_PASSES} times: {course.CI_PASSES} x {total:.0f} s exceeds the "
+        f"{course.CI_NOTEBOOK_BUDGET_S} s budget of issue 5; make the defaults smaller (FULL=True: papermill)"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# execution (marked: deselect with -m "not notebooks")
+
+
+def _pytest_nbval(folder, timeout_s):
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-rf",
+        "-p",
+        "no:cacheprovider",
+        "--nbval-lax",
+        f"--nbval-cell-timeout={course.CELL_TIMEOUT_S}",
+        str(folder),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=folder, timeout=timeout_s)
+    return proc.returncode, " ".join(cmd[2:]), proc.stdout[-6000:] + proc.stderr[-3000:]
+
+
+def _suite_timeout():
+    return 60 + 3 * course.NOTEBOOK_BUDGET_S * max(1, len(NOTEBOOKS))
+
+
+@pytest.mark.notebooks
+def test_nbval_lax_instructor_notebooks():
+    """``pytest --nbval-lax notebooks/`` (cwd notebooks/, as in JupyterLab): every cell runs without error."""
+    rc, cmd, out = _pytest_nbval(course.notebooks_dir(), _suite_timeout())
+    assert rc == 0, f"{cmd} failed:\n{out}"
+
+
+@pytest.mark.notebooks
+def test_nbval_lax_student_version(tmp_path_factory):
+    """The student build runs under nbval: stubs and their checks raise (tagged raises-exception), rest runs.
+
+    It is built into a temporary folder outside the repository, which also proves no notebook depends on its
+    own location or the working directory.
+    """
+    out = tmp_path_factory.mktemp("student")
+    course.build_student(out)
+    rc, cmd, log = _pytest_nbval(out, _suite_timeout())
+    assert rc == 0, (
+        f"{cmd} failed. A cell after an exercise must not use names that only the solution "
+        f"defines (students run it unsolved):\n{log}"
+    )
+
+
+@pytest.mark.notebooks
+@pytest.mark.parametrize("nb", NOTEBOOKS, ids=IDS)
+def test_checks_fail_on_stub_and_pass_with_solution(nb):
+    report = course.verify_exercises(nb)
+    assert report.ok, report.summary()
+
+
+@pytest.mark.notebooks
+@pytest.mark.real
+def test_notebook_10_on_real_scenarionet(tmp_path):
+    """Notebook 10 with DATA_DIR = ../shared/scenarionet-real (papermill; skipped when either is absent)."""
+    nbs = course.list_notebooks(only=["10"])
+    if not nbs:
+        pytest.skip("notebook 10 is not written yet")
+    real = paths.shared_real_dir()
+    if real is None:
+        pytest.skip("no ../shared/scenarionet-real")
+    defaults = course.parameters_of(course.load(nbs[0]), nbs[0].name)
+    assert "DATA_DIR" in defaults, f"{nbs[0].name} must take a DATA_DIR parameter (issue 5)"
+    rec = course.run_notebook(nbs[0], tmp_path / nbs[0].name, {"DATA_DIR": str(real)}, cwd=tmp_path)
+    assert rec.ok, f"{nbs[0].name} on {real}: {rec.error}"
