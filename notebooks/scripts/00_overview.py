@@ -61,10 +61,10 @@ from pcm_lite.utils import check_close, seed_everything, set_threads
 """)
 
 PARAMETERS = code(r"""
-SEED = 0  # random seed (toy scene jitter, the intervention demo)
-FULL = False  # no paper-scale variant of this notebook; kept so every notebook takes the same flags
-THREADS = 2  # torch CPU threads: the course's laptop has 2 cores
-N_CITIES = 2  # cities drawn side by side in the problem figure
+SEED: int = 0  # random seed (toy scene jitter, the intervention demo)
+FULL: bool = False  # no paper-scale variant of this notebook; kept so every notebook takes the same flags
+THREADS: int = 2  # torch CPU threads: the course's laptop has 2 cores
+N_CITIES: int = 2  # cities drawn side by side in the problem figure (1 to 3)
 """, tags=["parameters"])
 
 SETUP = code(r"""
