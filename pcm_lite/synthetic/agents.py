@@ -105,14 +105,15 @@ class Pedestrians:
         self.v += np.clip(target - self.v, -1.5 * dt, 1.0 * dt)
         self.s = np.minimum(self.s + self.v * dt, (self.path.shape[1] - 1) * PED_STEP)
 
-    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Current positions ``(n, 2)`` (with a small gait sway) and headings ``(n,)``."""
-        k = np.minimum((self.s / PED_STEP).astype(int), self.path.shape[1] - 2)
-        f = (self.s / PED_STEP - k)[:, None]
-        ar = np.arange(self.n)
+    def states(self, s: np.ndarray, v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(n, T, 2)`` (with a small gait sway) and headings ``(n, T)`` for recorded arcs ``s``
+        and speeds ``v`` ``(n, T)`` at times ``t`` ``(T,)``."""
+        k = np.minimum((s / PED_STEP).astype(int), self.path.shape[1] - 2)  # (n, T)
+        f = (s / PED_STEP - k)[..., None]
+        ar = np.arange(self.n)[:, None]
         pos = self.path[ar, k] * (1 - f) + self.path[ar, k + 1] * f
         tan = self.tan[ar, k]
-        sway = 0.03 * np.sin(2 * np.pi * 0.9 * t + self.sway) * (self.v > 0.2)
-        pos = pos + sway[:, None] * np.stack([-tan[:, 1], tan[:, 0]], axis=1)
-        head = np.where(self.v > 0.2, np.arctan2(tan[:, 1], tan[:, 0]), self.heading0)
+        sway = 0.03 * np.sin(2 * np.pi * 0.9 * t[None] + self.sway[:, None]) * (v > 0.2)
+        pos = pos + sway[..., None] * np.stack([-tan[..., 1], tan[..., 0]], axis=-1)
+        head = np.where(v > 0.2, np.arctan2(tan[..., 1], tan[..., 0]), self.heading0[:, None])
         return pos, head

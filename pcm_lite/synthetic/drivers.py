@@ -1,7 +1,7 @@
 """Drivers and cyclists: kinematic bicycle model + pure-pursuit lane following + IDM + right of way.
 
-Every vehicle (and cyclist) follows a route through the lane graph (turn choices drawn at each junction). Each
-step of dt = 0.1 s it chooses
+Every vehicle (and cyclist) follows a route through the lane graph (turn choices drawn at each junction).
+Every ``CONTROL_EVERY * dt`` = 0.2 s (a driver's update rate; the recording is at dt = 0.1 s) it chooses
 
 * a steering angle by **pure pursuit** towards a point ``L_d`` ahead on its route (rate- and angle-limited),
 * an acceleration by the **Intelligent Driver Model**: free-road term towards a desired speed that respects
@@ -25,8 +25,15 @@ from pcm_lite.synthetic.roads import Network, arclength
 
 DT = 0.1  #: recorded step (s)
 SUBSTEPS = 2  #: integration substeps per step
+CONTROL_EVERY = 2  #: drivers update steering and acceleration every CONTROL_EVERY steps (5 Hz)
+DT_C = DT * CONTROL_EVERY  #: control period (s)
 LOOKAHEAD = 90.0  #: path beyond the distance a vehicle can travel (m)
 FAR = -1.0e6  #: "lane not on this route" marker
+
+
+def _nz(mask):
+    """Indices of True entries of a 1-D mask (``np.flatnonzero`` without its wrapper overhead)."""
+    return mask.nonzero()[0]
 
 
 def _clip(x, lo, hi):
@@ -77,7 +84,7 @@ def _agent_params(city: CityPreset, rng: np.random.Generator, kind: str) -> dict
 
 def spawn(net: Network, city: CityPreset, rng: np.random.Generator, duration: float) -> list[dict]:
     """Initial vehicles and cyclists on road lanes, plus vehicles that enter at the border later."""
-    lens = np.array([arclength(ln.pts)[-1] for ln in net.lanes])
+    lens = net.lane_lengths()
     specs: list[dict] = []
     for li, ln in enumerate(net.lanes):
         if ln.kind != "road":
@@ -138,7 +145,7 @@ def simulate(
     specs = spawn(net, city, rng, duration)
     lanes = net.lanes
     n_l = len(lanes)
-    lens = np.array([arclength(ln.pts)[-1] for ln in lanes])
+    lens = net.lane_lengths()
     N = len(specs)
     vmax_city = max(city.speed_limit_kmh, city.speed_limit_side_kmh) / 3.6 * 1.4
     P = int(np.ceil(max([s["arc0"] for s in specs], default=0) + vmax_city * duration + LOOKAHEAD))
@@ -268,132 +275,135 @@ def simulate(
     out_th, out_v = np.zeros((N, n_steps)), np.zeros((N, n_steps))
     out_act = np.zeros((N, n_steps), bool)
     n_p = peds.n if peds is not None else 0
-    ped_xy, ped_th = np.zeros((n_p, n_steps, 2)), np.zeros((n_p, n_steps))
+    ped_s, ped_v = np.zeros((n_p, n_steps)), np.zeros((n_p, n_steps))
     dts = DT / SUBSTEPS
     any_allway = bool(net.allway.any())
     path_x, path_y, tg_x, tg_y = path[..., 0], path[..., 1], tg[..., 0], tg[..., 1]
     for t in range(n_steps):
-        # progress along the route: project the rear axle on the path (one Newton step; drivers stay close)
-        k = _clip(s.astype(int), 0, P - 2)
-        f = s - k
-        px = path_x[ar, k] + f * (path_x[ar, k + 1] - path_x[ar, k])
-        py = path_y[ar, k] + f * (path_y[ar, k + 1] - path_y[ar, k])
-        s = _clip(s + (x - px) * tg_x[ar, k] + (y - py) * tg_y[ar, k], 0.0, P - 2.0)
-        k = s.astype(int)
-        # leader on the route: other agents on lanes that lie ahead on my route (FAR: lane not on my route)
-        lj = lane_at[ar, k]
-        own = np.where(
-            lj < n_l, M[ar, lj], 0.0
-        )  # j's arc where its current lane starts (0 off the lane graph)
-        rel = M[:, lj] + (s - own - s[:, None])  # (N, N) j's rear axle ahead of mine along my route
-        ok = (rel > 0.1) & (rel < 100.0) & (active[None, :] & ~eye)
-        gap = np.where(ok, rel + rear_off[None, :], np.inf)
-        jl = np.argmin(gap, axis=1)
-        g_lead = gap[ar, jl] - front_off
-        if t == 0:  # start near the IDM equilibrium behind the leader (no braking transient)
-            v = np.minimum(v, np.maximum(g_lead - s0, 0.0) / T_h)
-        v_lead = v[jl]
-        # dormant agents enter when their entry is clear
-        if not active.all():
-            wake = ~active & (t * DT >= par["t_spawn"]) & (g_lead > 12.0)
-            if wake.any():
-                twin = wake[None, :] & lower & (start_lane[:, None] == start_lane[None, :])
-                active |= wake & ~twin.any(axis=1)  # one entry per lane and step
-        # junction right of way
-        g = np.minimum((gate_e < (s + rear_off)[:, None]).sum(axis=1), G - 1)
-        new_gate = g != g_prev
-        if t == 0 or new_gate.any():  # the (N, N) gathers only change when someone passes a junction
-            committed[new_gate], stopped_at[new_gate], waited[new_gate] = False, np.inf, 0.0
-            gc = gate_c[ar, g]
-            ch = np.flatnonzero(new_gate) if t else ar
-            conf[ch, :], conf[:, ch] = net.conflict[gc[ch, None], gc], net.conflict[gc[:, None], gc[ch]]
-            prio[ch, :], prio[:, ch] = net.priority[gc[ch, None], gc], net.priority[gc[:, None], gc[ch]]
-            conf &= ~eye
-            conf_prio = conf & prio
-            gs, stop_req, has_gate = gate_s[ar, g], net.must_stop[gc], gc < n_l
-            aw = net.allway[gc]
-        g_prev = g
-        d = gs - (s + front_off)  # front bumper to the stop line
-        live = active & has_gate
-        inside = (d <= 0.0) & live
-        appr = (d > 0.0) & (d < 110.0) & live
-        stopped = np.isfinite(stopped_at)
-        just_stopped = appr & (d < 4.0) & (v < 0.3) & ~stopped
-        if just_stopped.any():
-            stopped_at[just_stopped] = t
-            stopped = stopped | just_stopped
-        eta = d / np.maximum(v, 1.0)
-        # blocked by a conflicting movement inside, or by one with priority arriving within my gap
-        a_idx = np.flatnonzero(appr)
-        blocked = (conf_prio[:, a_idx] & (eta[a_idx][None, :] < gap_acc[:, None])).any(axis=1)
-        if any_allway and aw.any():  # all-way stops: whoever stopped first goes first
-            w_idx = np.flatnonzero(appr & stopped)
-            fcfs = (conf[:, w_idx] & (stopped_at[w_idx][None, :] < stopped_at[:, None])).any(axis=1)
-            blocked = np.where(aw, fcfs, blocked)
-        busy = conf[:, np.flatnonzero(inside | (committed & appr))].any(axis=1)
-        waited = np.where(appr & (v < 0.5) & (d < 12.0), waited + DT, waited)
-        impatient = appr & (waited > patience)
-        if impatient.any():  # long waits (right-before-left deadlocks): the longest waiter goes
-            i_idx = np.flatnonzero(impatient)
-            wi = waited[i_idx][None, :]
-            first = (wi > waited[:, None]) | ((wi == waited[:, None]) & lower[:, i_idx])
-            blocked &= ~(impatient & ~(conf[:, i_idx] & first).any(axis=1))
-        permitted = ~blocked & ~busy & (~stop_req | stopped)
-        # ties (two conflicting drivers cleared in the same step): the lower index goes first
-        c_idx = np.flatnonzero(appr & permitted & ~committed)
-        if len(c_idx):
-            permitted &= ~(conf[:, c_idx] & lower[:, c_idx]).any(axis=1) | committed
-        committed |= appr & permitted & (d < np.maximum(3.0, v * v / (2 * b_c) + 2.0))
-        closed = appr & ~committed & ~permitted
-        stop_now = appr & stop_req & ~stopped
-        g_gate = np.where(closed | stop_now, d + s0 - 0.5, np.inf)
-        if trace is not None:
-            trace.append(
-                dict(
-                    d=d.copy(),
-                    gate=gc.copy(),
-                    permitted=permitted.copy(),
-                    committed=committed.copy(),
-                    closed=closed.copy(),
-                    lead_gap=g_lead.copy(),
-                    lead_j=jl.copy(),
-                    v=v.copy(),
+        # drivers decide every CONTROL_EVERY steps; steering and acceleration are held in between
+        if t % CONTROL_EVERY == 0:
+            # progress along the route: project the rear axle on the path (one Newton step)
+            k = _clip(s.astype(int), 0, P - 2)
+            f = s - k
+            px = path_x[ar, k] + f * (path_x[ar, k + 1] - path_x[ar, k])
+            py = path_y[ar, k] + f * (path_y[ar, k + 1] - path_y[ar, k])
+            s = _clip(s + (x - px) * tg_x[ar, k] + (y - py) * tg_y[ar, k], 0.0, P - 2.0)
+            k = s.astype(int)
+            # leader: other agents on lanes that lie ahead on my route (FAR: lane not on my route)
+            lj = lane_at[ar, k]
+            own = np.where(
+                lj < n_l, M[ar, lj], 0.0
+            )  # j's arc where its current lane starts (0 off the lane graph)
+            rel = M[:, lj] + (s - own - s[:, None])  # (N, N) j's rear axle ahead of mine along my route
+            ok = (rel > 0.1) & (rel < 100.0) & (active[None, :] & ~eye)
+            gap = np.where(ok, rel + rear_off[None, :], np.inf)
+            jl = np.argmin(gap, axis=1)
+            g_lead = gap[ar, jl] - front_off
+            if t == 0:  # start near the IDM equilibrium behind the leader (no braking transient)
+                v = np.minimum(v, np.maximum(g_lead - s0, 0.0) / T_h)
+            v_lead = v[jl]
+            # dormant agents enter when their entry is clear
+            if not active.all():
+                wake = ~active & (t * DT >= par["t_spawn"]) & (g_lead > 12.0)
+                if wake.any():
+                    twin = wake[None, :] & lower & (start_lane[:, None] == start_lane[None, :])
+                    active |= wake & ~twin.any(axis=1)  # one entry per lane and step
+            # junction right of way
+            g = np.minimum((gate_e < (s + rear_off)[:, None]).sum(axis=1), G - 1)
+            new_gate = g != g_prev
+            if t == 0 or new_gate.any():  # the (N, N) gathers only change when someone passes a junction
+                committed[new_gate], stopped_at[new_gate], waited[new_gate] = False, np.inf, 0.0
+                gc = gate_c[ar, g]
+                ch = _nz(new_gate) if t else ar
+                conf[ch, :], conf[:, ch] = net.conflict[gc[ch, None], gc], net.conflict[gc[:, None], gc[ch]]
+                prio[ch, :], prio[:, ch] = net.priority[gc[ch, None], gc], net.priority[gc[:, None], gc[ch]]
+                conf &= ~eye
+                conf_prio = conf & prio
+                gs, stop_req, has_gate = gate_s[ar, g], net.must_stop[gc], gc < n_l
+                aw = net.allway[gc]
+            g_prev = g
+            d = gs - (s + front_off)  # front bumper to the stop line
+            live = active & has_gate
+            inside = (d <= 0.0) & live
+            appr = (d > 0.0) & (d < 110.0) & live
+            stopped = np.isfinite(stopped_at)
+            just_stopped = appr & (d < 4.0) & (v < 0.3) & ~stopped
+            if just_stopped.any():
+                stopped_at[just_stopped] = t
+                stopped = stopped | just_stopped
+            eta = d / np.maximum(v, 1.0)
+            # blocked by a conflicting movement inside, or by one with priority arriving within my gap
+            a_idx = _nz(appr)
+            blocked = (conf_prio[:, a_idx] & (eta[a_idx][None, :] < gap_acc[:, None])).any(axis=1)
+            if any_allway and aw.any():  # all-way stops: whoever stopped first goes first
+                w_idx = _nz(appr & stopped)
+                fcfs = (conf[:, w_idx] & (stopped_at[w_idx][None, :] < stopped_at[:, None])).any(axis=1)
+                blocked = np.where(aw, fcfs, blocked)
+            busy = conf[:, _nz(inside | (committed & appr))].any(axis=1)
+            waited = np.where(appr & (v < 0.5) & (d < 12.0), waited + DT_C, waited)
+            impatient = appr & (waited > patience)
+            if impatient.any():  # long waits (right-before-left deadlocks): the longest waiter goes
+                i_idx = _nz(impatient)
+                wi = waited[i_idx][None, :]
+                first = (wi > waited[:, None]) | ((wi == waited[:, None]) & lower[:, i_idx])
+                blocked &= ~(impatient & ~(conf[:, i_idx] & first).any(axis=1))
+            permitted = ~blocked & ~busy & (~stop_req | stopped)
+            # ties (two conflicting drivers cleared in the same step): the lower index goes first
+            c_idx = _nz(appr & permitted & ~committed)
+            if len(c_idx):
+                permitted &= ~(conf[:, c_idx] & lower[:, c_idx]).any(axis=1) | committed
+            committed |= appr & permitted & (d < np.maximum(3.0, v * v / (2 * b_c) + 2.0))
+            closed = appr & ~committed & ~permitted
+            stop_now = appr & stop_req & ~stopped
+            g_gate = np.where(closed | stop_now, d + s0 - 0.5, np.inf)
+            if trace is not None:
+                trace.append(
+                    dict(
+                        d=d.copy(),
+                        gate=gc.copy(),
+                        permitted=permitted.copy(),
+                        committed=committed.copy(),
+                        closed=closed.copy(),
+                        t=t,
+                        lead_gap=g_lead.copy(),
+                        lead_j=jl.copy(),
+                        v=v.copy(),
+                    )
                 )
-            )
-        # crosswalks occupied by pedestrians
-        g_cw = np.full(N, np.inf)
-        if peds is not None and peds.n:
-            occ = np.append(peds.occupied(), False)
-            ids, arcs = cw_id[ar, g], cw_s[ar, g]  # (N, 2)
-            dcw = arcs - 1.5 - (s + front_off)[:, None]
-            hit = occ[ids] & (dcw > -0.5)
-            g_cw = np.where(hit, dcw + s0[:, None], np.inf).min(axis=1)
-        if trace is not None:
-            trace[-1].update(g_gate=g_gate.copy(), g_cw=g_cw.copy())
-        # IDM
-        v0 = np.maximum(env[ar, k], 0.5)
-        r = v / v0
-        free = 1.0 - (r * r) * (r * r)
-        s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / (2 * sqrt_ab))
-        inter = s_star / np.maximum(g_lead, 0.1)
-        inter = inter * inter
-        s_stop = s0 + np.maximum(0.0, v * T_h + v * v / (2 * sqrt_ab))
-        i2 = s_stop / np.maximum(np.minimum(g_gate, g_cw), 0.1)
-        inter = np.maximum(inter, i2 * i2)
-        a_cmd = _clip(a_max * (free - inter), -8.0, a_max)
-        acc = acc + _clip(a_cmd - acc, -1.5, 0.5)
-        # pure pursuit towards a point L_d ahead
-        ld = _clip(0.5 * v + 3.5, 4.0, 16.0)
-        kt = np.minimum((s + ld).astype(int), P - 1)
-        dx, dy = path[ar, kt, 0] - x, path[ar, kt, 1] - y
-        alpha = np.arctan2(dy, dx) - th
-        dist = np.maximum(np.hypot(dx, dy), 1.0)
-        d_cmd = _clip(np.arctan2(2.0 * Lw * np.sin(alpha), dist), -steer, steer)
-        delta = delta + _clip(d_cmd - delta, -0.08, 0.08)
+            # crosswalks occupied by pedestrians
+            g_cw = np.full(N, np.inf)
+            if peds is not None and peds.n:
+                occ = np.append(peds.occupied(), False)
+                ids, arcs = cw_id[ar, g], cw_s[ar, g]  # (N, 2)
+                dcw = arcs - 1.5 - (s + front_off)[:, None]
+                hit = occ[ids] & (dcw > -0.5)
+                g_cw = np.where(hit, dcw + s0[:, None], np.inf).min(axis=1)
+            if trace is not None:
+                trace[-1].update(g_gate=g_gate.copy(), g_cw=g_cw.copy())
+            # IDM
+            v0 = np.maximum(env[ar, k], 0.5)
+            r = v / v0
+            free = 1.0 - (r * r) * (r * r)
+            s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / (2 * sqrt_ab))
+            inter = s_star / np.maximum(g_lead, 0.1)
+            inter = inter * inter
+            s_stop = s0 + np.maximum(0.0, v * T_h + v * v / (2 * sqrt_ab))
+            i2 = s_stop / np.maximum(np.minimum(g_gate, g_cw), 0.1)
+            inter = np.maximum(inter, i2 * i2)
+            a_cmd = _clip(a_max * (free - inter), -8.0, a_max)
+            acc = acc + _clip(a_cmd - acc, -15.0 * DT_C, 5.0 * DT_C)  # jerk limits (m/s^3)
+            # pure pursuit towards a point L_d ahead
+            ld = _clip(0.5 * v + 3.5, 4.0, 16.0)
+            kt = np.minimum((s + ld).astype(int), P - 1)
+            dx, dy = path[ar, kt, 0] - x, path[ar, kt, 1] - y
+            alpha = np.arctan2(dy, dx) - th
+            dist = np.maximum(np.hypot(dx, dy), 1.0)
+            d_cmd = _clip(np.arctan2(2.0 * Lw * np.sin(alpha), dist), -steer, steer)
+            delta = delta + _clip(d_cmd - delta, -0.8 * DT_C, 0.8 * DT_C)  # steering rate 0.8 rad/s
         # record, then integrate the kinematic bicycle model
         out_x[:, t], out_y[:, t], out_th[:, t], out_v[:, t], out_act[:, t] = x, y, th, v, active
         if peds is not None and peds.n:
-            ped_xy[:, t], ped_th[:, t] = peds.state(t * DT)
+            ped_s[:, t], ped_v[:, t] = peds.s, peds.v
             peds.step(DT, np.stack([x, y], 1), v, active)
         mv = active * dts
         yaw_k = np.tan(delta) / Lw
@@ -403,6 +413,11 @@ def simulate(
             y = y + vd * np.sin(th)
             th = th + vd * yaw_k
             v = np.maximum(v + mv * acc, 0.0)
+    ped_xy, ped_th = (
+        peds.states(ped_s, ped_v, np.arange(n_steps) * DT)
+        if n_p
+        else (np.zeros((0, n_steps, 2)), np.zeros((0, n_steps)))
+    )
     return dict(
         x=out_x, y=out_y, theta=out_th, v=out_v, active=out_act, params=specs, ped_xy=ped_xy, ped_theta=ped_th
     )

@@ -81,6 +81,8 @@ def bezier(p0, t0, p1, t1, step: float = 1.0) -> np.ndarray:
 
 def _clip_square(pts: np.ndarray, half: float) -> np.ndarray | None:
     """Longest run of points inside ``|x|, |y| <= half`` (None if fewer than 2)."""
+    if np.abs(pts).max() <= half:
+        return pts
     inside = np.all(np.abs(pts) <= half, axis=1)
     if inside.sum() < 2:
         return None
@@ -150,6 +152,12 @@ class Network:
     sidewalks: list[np.ndarray]  #: walking lines for pedestrians
     half: float  #: half-size of the simulated square
     map_half: float  #: half-size of the written square
+
+    def lane_lengths(self) -> np.ndarray:
+        """``(n_lanes,)`` arc length of every lane (cached)."""
+        if getattr(self, "_lane_len", None) is None or len(self._lane_len) != len(self.lanes):
+            self._lane_len = np.array([arclength(ln.pts)[-1] for ln in self.lanes])
+        return self._lane_len
 
 
 # ------------------------------------------------------------------------------------------------ street layo
@@ -292,8 +300,8 @@ def _crossings(a: np.ndarray, b: np.ndarray, step: int = 8) -> list[tuple[float,
     lo, hi = np.maximum(a.min(0), b.min(0)), np.minimum(a.max(0), b.max(0))
     if np.any(lo > hi):
         return []
-    ia = np.unique(np.r_[np.arange(0, len(a), step), len(a) - 1])
-    ib = np.unique(np.r_[np.arange(0, len(b), step), len(b) - 1])
+    ia = np.r_[np.arange(0, len(a) - 1, step), len(a) - 1]
+    ib = np.r_[np.arange(0, len(b) - 1, step), len(b) - 1]
     sa, sb = arclength(a)[ia], arclength(b)[ib]
     p, r = a[ia[:-1]], a[ia[1:]] - a[ia[:-1]]  # (na, 2)
     q, s = b[ib[:-1]], b[ib[1:]] - b[ib[:-1]]  # (nb, 2)
@@ -339,10 +347,12 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
     for cand in candidates:
         cs, ct = arclength(cand.pts), tangents(cand.pts)
         new: list[tuple[int, float, float, np.ndarray, float]] = []
+        overpasses: list[tuple[int, np.ndarray]] = []
         ok = True
         for i, st in enumerate(streets):
             for sa, sb, pt in _crossings(st.pts, cand.pts):
                 if np.any(np.abs(pt) > half - 25.0):
+                    overpasses.append((i, pt))
                     continue  # crossings near the simulated border stay plain overpasses
                 ta = Tg[i][min(np.searchsorted(S[i], sa), len(S[i]) - 1)]
                 tb = ct[min(np.searchsorted(cs, sb), len(cs) - 1)]
@@ -365,6 +375,9 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
                 for n_ in new:
                     if n_[0] == i:
                         near |= np.hypot(*(a - n_[3]).T) < n_[4] + 6.0
+                for i_o, pt in overpasses:
+                    if i_o == i:
+                        near |= np.hypot(*(a - pt).T) < 40.0
                 if np.any(d[~near] < max(_half_widths(st, w)) + max(_half_widths(cand, w)) + 1.5):
                     ok = False
                     break

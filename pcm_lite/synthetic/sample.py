@@ -19,10 +19,10 @@ from pcm_lite.synthetic.cities import CITIES, field_docs
 
 #: scenarios per city and split; sized so that the whole sample stays under :data:`BUDGET_BYTES`
 SAMPLE_PLAN: dict[str, dict[str, int]] = {
-    "gridtown": {"train": 30, "test": 10},
-    "oldtown": {"train": 24, "test": 9},
-    "boulevard": {"train": 26, "test": 10},
-    "riverside": {"train": 32, "test": 12},
+    "gridtown": {"train": 28, "test": 10},
+    "oldtown": {"train": 21, "test": 8},
+    "boulevard": {"train": 25, "test": 10},
+    "riverside": {"train": 28, "test": 12},
 }
 #: generator seed per split (disjoint: no scenario of a test split can appear in a train split)
 SAMPLE_SEEDS: dict[str, int] = {"train": 1, "test": 2}

@@ -229,6 +229,7 @@ def _object_summary(track: dict, tid: str) -> dict:
 def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
     """Lanes (with entry/exit ids), lines, edges, bike lanes, crosswalks, driveways, stop signs."""
     feats: dict[str, dict] = {}
+    pending: list[tuple[dict, str, np.ndarray]] = []  # geometry to move to the global frame in one go
     nid = 100
     lane_ids: dict[int, int] = {}
     lane_pts: dict[int, np.ndarray] = {}
@@ -244,7 +245,7 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
         half_w = np.full((len(p), 2), ln.width / 2, dtype=np.float32)
         feats[str(fid)] = {
             "type": "LANE_SURFACE_STREET",
-            "polyline": fr.xyz(p),
+            "polyline": None,
             "width": half_w,
             "speed_limit_kmh": float(ln.speed_kmh),
             "speed_limit_mph": float(ln.speed_kmh / 1.609344),
@@ -256,6 +257,7 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
             "left_boundaries": [],
             "right_boundaries": [],
         }
+        pending.append((feats[str(fid)], "polyline", p))
     for ftype, key, pts, extra in net.features:
         if key == "polygon":
             if not np.all(np.abs(pts) <= map_half):
@@ -267,7 +269,8 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
                 continue
             if len(p) > 3:  # 1 m input -> every second point (keep the last)
                 p = np.vstack([p[:-1:2], p[-1:]])
-        f = {"type": ftype, key: fr.xyz(p)}
+        f = {"type": ftype, key: None}
+        pending.append((f, key, p))
         if "width" in extra:
             f["width"] = np.full((len(p), 2), extra["width"] / 2, dtype=np.float32)
         if "speed_limit_kmh" in extra:
@@ -277,7 +280,8 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
         nid += 1
     for cw in net.crosswalks:
         if np.all(np.abs(cw["polygon"]) <= map_half):
-            feats[str(nid)] = {"type": "CROSSWALK", "polygon": fr.xyz(cw["polygon"])}
+            feats[str(nid)] = {"type": "CROSSWALK", "polygon": None}
+            pending.append((feats[str(nid)], "polygon", cw["polygon"]))
             nid += 1
     seen = set()
     for ln in net.lanes:
@@ -294,4 +298,9 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
                     "lane": [lane_ids[ln.in_lane]],
                 }
                 nid += 1
+    if pending:
+        allp = fr.xyz(np.concatenate([p for _, _, p in pending]))
+        ends = np.cumsum([len(p) for _, _, p in pending])
+        for (f, key, _), a, b in zip(pending, np.concatenate([[0], ends[:-1]]), ends):
+            f[key] = allp[a:b]
     return feats
