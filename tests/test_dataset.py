@@ -182,3 +182,18 @@ def test_real_waymo_folders(real_dir):
     assert torch.all(b.target[~b.target_mask] == 0)
     assert torch.all(b.target_mask.sum(1) >= 10) and b.map_mask.any(dim=(1, 2)).all()
     assert {m["dataset"] for m in ds.meta} == {"waymo"} and {m["anchor"] for m in ds.meta} == {20}
+
+
+def test_bundled_sample_data():
+    from pcm_lite.paths import sample_dir
+
+    folders = sorted(p for p in sample_dir().glob("*/test") if p.is_dir())
+    if not folders:
+        pytest.skip("data/sample not generated")
+    ds = ScenarioDataset(folders, FeatureConfig(), verbose=False)
+    assert set(ds.groups("city")) == {f.parent.name for f in folders}  # every city gives samples
+    b = collate([ds[i] for i in range(0, len(ds), max(1, len(ds) // 64))])
+    assert torch.isfinite(b.agents).all() and torch.isfinite(b.map).all() and torch.isfinite(b.target).all()
+    assert torch.all(b.agents[:, 0, -1, :2].abs() < 1e-3) and torch.all(b.agents[:, 0, -1, 3] > 0.999)
+    assert torch.all(b.agents[~b.agents_mask] == 0) and torch.all(b.map[~b.map_mask] == 0)
+    assert b.map_mask.any(dim=(1, 2)).all() and (b.state0[:, 3] >= -1).all()
