@@ -310,9 +310,13 @@ def test_cities_differ_beyond_noise():
 def test_make_dataset_and_cli(tmp_path):
     from pcm_lite.cli import main
 
-    files = make_dataset(tmp_path / "db", "riverside", 2, 5, split="test")
+    files = make_dataset(tmp_path / "db", "riverside", 3, 5, split="test")
     got = _read_db(tmp_path / "db")
-    assert len(files) == len(got) == 2 and all(g["metadata"]["split"] == "test" for g in got)
+    assert len(files) == len(got) == 3 and all(g["metadata"]["split"] == "test" for g in got)
+    files2 = make_dataset(tmp_path / "db2", "riverside", 3, 5, split="test", jobs=2)  # processes: same bytes
+    assert files2 == files
+    for f in files + ["dataset_summary.pkl"]:
+        assert (tmp_path / "db" / f).read_bytes() == (tmp_path / "db2" / f).read_bytes()
     assert (
         main(
             [

@@ -37,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="regenerate data/sample (every city, train and test, checksums, README)",
     )
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes (same output for any value)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         from pcm_lite.paths import sample_dir
         from pcm_lite.synthetic.sample import make_sample
 
-        counts = make_sample(progress=progress)
+        counts = make_sample(progress=progress, jobs=args.jobs)
         for key, c in counts.items():
             print(
                 f"{key:20s} {c['scenarios']:4d} scenarios {c['tracks_to_predict']:5d} tracks_to_predict "
@@ -65,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
     total = 0
     for city in cities:
         out = Path(args.out) / city if args.city == "all" else Path(args.out)
-        files = make_dataset(out, city, args.n, args.seed, split=args.split, progress=progress)
+        files = make_dataset(
+            out, city, args.n, args.seed, split=args.split, progress=progress, jobs=args.jobs
+        )
         total += len(files)
         print(f"{city}: {len(files)} scenarios -> {out}")
     dt = time.perf_counter() - t0

@@ -79,29 +79,52 @@ def iter_scenarios(city: str, n: int, seed: int) -> Iterator[dict]:
         yield generate_scenario(city, seed, i)
 
 
+def _generate_for_split(args: tuple[str, int, int, str]) -> dict:
+    city, seed, index, split = args
+    sc = generate_scenario(city, seed, index)
+    sc["metadata"]["split"] = split
+    return sc
+
+
 def make_dataset(
-    out: str | os.PathLike, city: str, n: int, seed: int, split: str = "train", progress: bool = False
+    out: str | os.PathLike,
+    city: str,
+    n: int,
+    seed: int,
+    split: str = "train",
+    progress: bool = False,
+    jobs: int = 1,
 ) -> list[str]:
     """Write ``n`` scenarios of ``city`` as a ScenarioNet database in ``out``; return the file names.
 
     ``split`` is recorded in each scenario's metadata (``metadata["split"]``); use disjoint seeds for train
-    and test. ``progress`` shows a tqdm bar.
+    and test. ``progress`` shows a tqdm bar; ``jobs > 1`` generates in that many processes (same files:
+    every scenario is a pure function of ``(city, seed, index)`` and the order is kept).
     """
     from pcm_lite.scenarionet import write_dataset
 
     get_city(city)
     if n < 1:
         raise ValueError(f"make_dataset: n must be >= 1, got {n}")
+    tasks = [(city, int(seed), i, split) for i in range(n)]
 
     def gen() -> Iterator[dict]:
-        it = range(n)
-        if progress:
-            from tqdm.auto import tqdm
+        if jobs > 1:
+            import multiprocessing as mp
 
-            it = tqdm(it, desc=f"{city}/{split}", unit="scn", leave=False)
-        for i in it:
-            sc = generate_scenario(city, seed, i)
-            sc["metadata"]["split"] = split
-            yield sc
+            with mp.get_context("spawn").Pool(jobs) as pool:
+                yield from _progress(
+                    pool.imap(_generate_for_split, tasks, chunksize=4), n, city, split, progress
+                )
+        else:
+            yield from _progress(map(_generate_for_split, tasks), n, city, split, progress)
 
     return write_dataset(out, gen())
+
+
+def _progress(it, n: int, city: str, split: str, on: bool):
+    if not on:
+        return it
+    from tqdm.auto import tqdm
+
+    return tqdm(it, total=n, desc=f"{city}/{split}", unit="scn", leave=False)

@@ -10,7 +10,7 @@ Every ``CONTROL_EVERY * dt`` = 0.2 s (a driver's update rate; the recording is a
   crosswalk,
 
 and the state ``s = (x, y, theta, v)`` of the rear axle is integrated with the kinematic bicycle model
-``x' = v cos(theta), y' = v sin(theta), theta' = v tan(delta) / L, v' = a`` at ``dt / SUBSTEPS``. Right of
+``x' = v cos(theta), y' = v sin(theta), theta' = v tan(delta) / L, v' = a`` (midpoint rule at dt). Right of
 way: a driver may enter a junction when no conflicting movement is inside it and no conflicting movement with
 priority arrives within the driver's gap-acceptance time (all-way stops: stop first, then first come first
 served). Introduced in ``notebooks/01_scenarios.ipynb``.
@@ -24,7 +24,6 @@ from pcm_lite.synthetic.cities import CityPreset
 from pcm_lite.synthetic.roads import Network, arclength
 
 DT = 0.1  #: recorded step (s)
-SUBSTEPS = 2  #: integration substeps per step
 CONTROL_EVERY = 2  #: drivers update steering and acceleration every CONTROL_EVERY steps (5 Hz)
 DT_C = DT * CONTROL_EVERY  #: control period (s)
 LOOKAHEAD = 90.0  #: path beyond the distance a vehicle can travel (m)
@@ -276,7 +275,6 @@ def simulate(
     out_act = np.zeros((N, n_steps), bool)
     n_p = peds.n if peds is not None else 0
     ped_s, ped_v = np.zeros((n_p, n_steps)), np.zeros((n_p, n_steps))
-    dts = DT / SUBSTEPS
     any_allway = bool(net.allway.any())
     path_x, path_y, tg_x, tg_y = path[..., 0], path[..., 1], tg[..., 0], tg[..., 1]
     for t in range(n_steps):
@@ -400,19 +398,21 @@ def simulate(
             dist = np.maximum(np.hypot(dx, dy), 1.0)
             d_cmd = _clip(np.arctan2(2.0 * Lw * np.sin(alpha), dist), -steer, steer)
             delta = delta + _clip(d_cmd - delta, -0.8 * DT_C, 0.8 * DT_C)  # steering rate 0.8 rad/s
+            yaw_k = np.tan(delta) / Lw  # yaw rate per unit speed, theta' = v tan(delta) / L
         # record, then integrate the kinematic bicycle model
         out_x[:, t], out_y[:, t], out_th[:, t], out_v[:, t], out_act[:, t] = x, y, th, v, active
         if peds is not None and peds.n:
             ped_s[:, t], ped_v[:, t] = peds.s, peds.v
             peds.step(DT, np.stack([x, y], 1), v, active)
-        mv = active * dts
-        yaw_k = np.tan(delta) / Lw
-        for _ in range(SUBSTEPS):
-            vd = v * mv
-            x = x + vd * np.cos(th)
-            y = y + vd * np.sin(th)
-            th = th + vd * yaw_k
-            v = np.maximum(v + mv * acc, 0.0)
+        # kinematic bicycle model, one midpoint (RK2) step per dt
+        mv = active * DT
+        v_mid = np.maximum(v + 0.5 * mv * acc, 0.0)
+        vd = v_mid * mv
+        th_mid = th + 0.5 * vd * yaw_k
+        x = x + vd * np.cos(th_mid)
+        y = y + vd * np.sin(th_mid)
+        th = th + vd * yaw_k
+        v = np.maximum(v + mv * acc, 0.0)
     ped_xy, ped_th = (
         peds.states(ped_s, ped_v, np.arange(n_steps) * DT)
         if n_p

@@ -46,7 +46,7 @@ def data_files(root: Path) -> list[Path]:
     return sorted(p for p in root.rglob("*.pkl") if p.is_file())
 
 
-def make_sample(root: str | Path | None = None, progress: bool = True) -> dict:
+def make_sample(root: str | Path | None = None, progress: bool = True, jobs: int = 1) -> dict:
     """Regenerate the whole sample under ``root`` (default ``data/sample``); return counts per database."""
     from pcm_lite.paths import sample_dir
     from pcm_lite.synthetic import make_dataset
@@ -59,7 +59,7 @@ def make_sample(root: str | Path | None = None, progress: bool = True) -> dict:
             out = root / city / split
             if out.exists():
                 shutil.rmtree(out)
-            files = make_dataset(out, city, n, SAMPLE_SEEDS[split], split=split, progress=progress)
+            files = make_dataset(out, city, n, SAMPLE_SEEDS[split], split=split, progress=progress, jobs=jobs)
             counts[f"{city}/{split}"] = _count(out, files)
     files = data_files(root)
     with open(root / CHECKSUMS, "w") as f:
