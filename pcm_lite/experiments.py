@@ -207,18 +207,22 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
     from pcm_lite.synthetic import CITIES, make_dataset
 
     cities = plan.cities or list(CITIES)
-    base = workdir if workdir is not None else paths.cache_dir() / "reproduce_data"
-    out = {}
+    source = plan.source or cities[0]
+    base = Path(workdir) if workdir is not None else paths.cache_dir() / "reproduce_data"
+    out: dict[str, dict[str, Path]] = {}
     for c in cities:
-        folder = Path(base) / f"{c}_n{plan.n_train}-{plan.n_test}_seeds{plan.data_seed}-{plan.data_seed + 1}"
-        splits = (("train", plan.n_train, plan.data_seed), ("test", plan.n_test, plan.data_seed + 1))
-        for split, n, seed in splits:
-            db = folder / split
+        # only the source city is trained on: the others need only a test split
+        splits = [("test", plan.n_test, plan.data_seed + 1)]
+        if c == source:
+            splits.insert(0, ("train", plan.n_train, plan.data_seed))
+        out[c] = {}
+        for split, n, seed in splits:  # disjoint seeds: no test scene is a train scene
+            db = base / f"{c}_{split}_n{n}_seed{seed}"
             if not _has_db(db):
                 if db.exists():
                     shutil.rmtree(db)
-                make_dataset(db, c, n, seed, split=split)  # disjoint seeds: no test scene is a train scene
-        out[c] = {"train": folder / "train", "test": folder / "test"}
+                make_dataset(db, c, n, seed, split=split)
+            out[c][split] = db
     return out
 
 
@@ -568,11 +572,7 @@ def reproduce(
     n_requests = sum(len(v) for d in (zs_keys, abl_keys, k_keys, lam_keys) for v in d.values())
     if progress:
         for city, c in counts.items():
-            print(
-                f"  {city}: train {c['train']['samples']} samples / {c['train']['scenarios']} scenarios, "
-                f"test {c['test']['samples']} / {c['test']['scenarios']}",
-                flush=True,
-            )
+            print(f"  {city}: {_count_text(c)}", flush=True)
         print(
             f"reproduce [{plan.label()}]: source {source}, {len(data)} cities, {len(reg.specs)} distinct "
             f"training runs for {n_requests} table cells (shared where the config is identical)",
@@ -736,7 +736,7 @@ def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[
     counts: dict[str, dict[str, dict]] = {}
     for city, d in data.items():
         counts[city] = {}
-        for split in ("train", "test"):
+        for split in [x for x in ("train", "test") if x in d]:
             ds = ScenarioDataset([d[split]], cfg.features, verbose=False)
             counts[city][split] = {
                 "samples": len(ds),
@@ -744,6 +744,11 @@ def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[
                 "skipped": sum(ds.skipped.values()),
             }
     return counts
+
+
+def _count_text(c: dict) -> str:
+    return ", ".join(f"{split} {v['samples']} samples from {v['scenarios']} scenarios"
+                     for split, v in c.items())
 
 
 def _headline(summary: dict) -> dict:
@@ -875,10 +880,7 @@ def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fi
         "- wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items()),
     ]
     for city, c in (counts or {}).items():
-        lines.append(
-            f"- data {city}: train {c['train']['samples']} samples from {c['train']['scenarios']} "
-            f"scenarios, test {c['test']['samples']} from {c['test']['scenarios']}"
-        )
+        lines.append(f"- data {city}{' (source)' if city == source else ''}: {_count_text(c)}")
     lines.append("")
     if plan.name != "full":
         lines += [

@@ -92,6 +92,14 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     for fig in ("qualitative", "zero_shot_cities", "ablation", "k_sensitivity", "lambda_sensitivity",
                 "latency", "loss_curves"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+    # generated train and test splits never share a scene
+    from pcm_lite.scenarionet import read_dataset_summary
+
+    dbs = sorted((out / "_data").iterdir())
+    train = [d for d in dbs if "_train_" in d.name]
+    assert len(train) == 1 and train[0].name.startswith("gridtown_")  # only the source city is trained on
+    test_ids = set().union(*(read_dataset_summary(d)[0] for d in dbs if "_test_" in d.name))
+    assert len(dbs) == 5 and test_ids and not set(read_dataset_summary(train[0])[0]) & test_ids
     zs = (out / "zero_shot.md").read_text()
     for method in ("PCM-lite", "Wayformer-lite", "Constant velocity", "CTRV"):
         assert f"| {method} |" in zs
