@@ -112,7 +112,9 @@ def make_dataset(
         if jobs > 1:
             import multiprocessing as mp
 
-            with mp.get_context("spawn").Pool(jobs) as pool:
+            # fork where available: spawn re-imports __main__, which fails for stdin scripts
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            with mp.get_context(method).Pool(jobs) as pool:
                 yield from _progress(
                     pool.imap(_generate_for_split, tasks, chunksize=4), n, city, split, progress
                 )
