@@ -115,8 +115,9 @@ def quick_plan() -> Plan:
 
 
 def full_plan() -> Plan:
-    """``reproduce`` (<= 60 min on 2 cores): larger generated cities, 3 seeds for the zero-shot table and the
-    ablation, every sweep point of the paper (1 seed)."""
+    """``reproduce`` (<= 60 min on 2 cores): a larger generated source city (100 training scenarios, about
+    1400 samples) and 30 test scenarios per city, 10 epochs, 3 seeds for the zero-shot table and the
+    ablation, every sweep point of the paper (1 seed). 20 distinct training runs (14 of them with the ODE)."""
     return Plan(
         name="full",
         seeds=[0, 1, 2],
@@ -124,10 +125,10 @@ def full_plan() -> Plan:
         sweep_seeds=[0],
         k_values=[0.2, 0.4, 0.5, 0.6, 0.8],
         lambda_values=[0.0, 0.25, 0.5, 0.75, 1.0],
-        epochs=8,
+        epochs=10,
         data="generate",
-        n_train=60,
-        n_test=20,
+        n_train=100,
+        n_test=30,
         latency_repeats=50,
         figure_scenes=6,
     )
@@ -534,10 +535,11 @@ def reproduce(
     fig_dir = Path(figures_dir) if figures_dir is not None else out_dir / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir.mkdir(parents=True, exist_ok=True)
-    if plan.threads is not None or jobs == 1:
-        from pcm_lite.utils import set_threads
+    from pcm_lite.utils import set_threads
 
-        set_threads(plan.threads)
+    # with parallel single-threaded runs, the main process (evaluation, latency) uses one thread as well:
+    # two intra-op threads on a busy 2-core machine can be 5x slower than one (oversubscription)
+    set_threads(plan.threads if plan.threads is not None else (1 if jobs > 1 else None))
     walls: dict[str, float] = {}
 
     t = time.perf_counter()

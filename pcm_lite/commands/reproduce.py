@@ -12,6 +12,7 @@ latency table and the qualitative figure, and writes markdown + CSV tables, figu
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 HELP = "run the paper's experiments at laptop scale (the main job)"
@@ -34,8 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jobs",
         type=int,
-        default=1,
-        help="training runs at once, one thread each (default 1: one run, --threads threads)",
+        default=None,
+        help="training runs at once, one torch thread each (default: 2 on a machine with >= 2 cores, "
+        "which is also robust on a busy laptop; 1 = one run at a time with --threads threads)",
     )
     parser.add_argument(
         "--threads", type=int, default=None, help="torch threads (default $PCM_LITE_THREADS or 2)"
@@ -74,8 +76,9 @@ def run(args: argparse.Namespace) -> int:
         plan.epochs = args.epochs
     plan.threads = args.threads
     out = Path(args.out) if args.out else paths.results_dir() / ("" if plan.name == "full" else plan.name)
+    jobs = args.jobs if args.jobs is not None else (2 if (os.cpu_count() or 1) >= 2 else 1)
     res = reproduce(
-        plan, out, jobs=args.jobs, progress=not args.no_progress, figures_dir=args.figures, skip=args.skip
+        plan, out, jobs=jobs, progress=not args.no_progress, figures_dir=args.figures, skip=args.skip
     )
     h = res["headline"]
     print(
