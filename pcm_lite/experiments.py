@@ -685,21 +685,7 @@ def reproduce(
 
     if "latency" not in skip:
         t = time.perf_counter()
-        rows = latency_rows(plan)
-        written["latency"] = write_table(
-            rows,
-            [
-                ("method", "Method"),
-                ("ms", "median (ms, batch 1)"),
-                ("p90", "p90 (ms)"),
-                ("params", "parameters"),
-            ],
-            out_dir,
-            "latency",
-            f"Inference latency (Table V), batch 1, CPU {platform.processor() or platform.machine()}",
-            "Median of repeated forward passes of the original branch in eval mode (pcm_lite.bench.latency).",
-        )
-        viz_results.plot_latency(rows, fig_dir / "latency.png")
+        written["latency"] = latency_table(plan, out_dir, fig_dir)
         walls["latency"] = time.perf_counter() - t
 
     if "figures" not in skip:
@@ -766,6 +752,29 @@ def _headline(summary: dict) -> dict:
         "bar_wayformer_met": relative_margin(pcm, wf) >= 0.10,
         "bar_cv_met": relative_margin(pcm, cv) >= 0.30,
     }
+
+
+def latency_table(plan: Plan, out_dir: Path, fig_dir: Path) -> dict:
+    """Table V (markdown + CSV) and its figure; needs no trained model. Returns :func:`write_table`'s dict."""
+    from pcm_lite import viz_results
+
+    rows = latency_rows(plan)
+    cols = [("method", "Method"), ("ms", "median (ms, batch 1)"), ("p90", "p90 (ms)"),
+            ("params", "parameters")]
+    out = write_table(
+        rows, cols, Path(out_dir), "latency",
+        f"Inference latency (Table V), batch 1, CPU {platform.processor() or platform.machine()}, "
+        f"{_threads()} torch thread(s)",
+        "Median of repeated forward passes of the original branch in eval mode (pcm_lite.bench.latency).",
+    )
+    viz_results.plot_latency(rows, Path(fig_dir) / "latency.png")
+    return out
+
+
+def _threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
 
 
 def latency_rows(plan: Plan) -> list[dict]:

@@ -118,3 +118,13 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
                  "--skip", "latency", "figures"]) == 0
     runs_info = json.loads((out / "summary.json").read_text())["runs"]
     assert runs_info and all(r["reused"] for r in runs_info.values())
+
+
+def test_reproduce_only_latency_trains_nothing(tmp_path):
+    from pcm_lite.cli import main
+
+    out = tmp_path / "lat"
+    assert main(["reproduce", "--tiny", "--only", "latency", "--out", str(out), "--threads", "1"]) == 0
+    md = (out / "latency.md").read_text()
+    assert "| PCM-lite |" in md and "| Constant velocity |" in md and not (out / "runs").exists()
+    assert (out / "figures" / "latency.png").is_file()

@@ -27,9 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="output folder (default results/, or results/quick)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds of the zero-shot table")
-    parser.add_argument("--data-root", default=None,
-                        help="use ROOT/<name>/{train,test} ScenarioNet databases (e.g. real converted data) "
-                        "instead of the bundled cities")
+    parser.add_argument(
+        "--data-root",
+        default=None,
+        help="use ROOT/<name>/{train,test} ScenarioNet databases (e.g. real converted data) "
+        "instead of the bundled cities",
+    )
     parser.add_argument("--source", default=None, help="training city (default: the first preset)")
     parser.add_argument("--epochs", type=int, default=None, help="override the plan's epochs")
     parser.add_argument(
@@ -48,6 +51,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         choices=["ablation", "k", "lambda", "latency", "figures"],
         help="experiments to leave out",
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        choices=["zero_shot", "ablation", "k", "lambda", "latency"],
+        help="run only these experiments (the zero-shot table always comes with a training experiment; "
+        "--only latency trains nothing)",
     )
     parser.add_argument("--figures", default=None, help="figure folder (default <out>/figures)")
     parser.add_argument("--no-progress", action="store_true")
@@ -70,16 +81,29 @@ def run(args: argparse.Namespace) -> int:
         names = sorted(p.name for p in root.iterdir() if (p / "train").is_dir() and (p / "test").is_dir())
         if not names:
             raise SystemExit(f"pcm-lite reproduce: no <name>/train and <name>/test folders under {root}")
-        plan.data, plan.folders = "folders", {n: {"train": root / n / "train", "test": root / n / "test"}
-                                              for n in names}
+        plan.data, plan.folders = (
+            "folders",
+            {n: {"train": root / n / "train", "test": root / n / "test"} for n in names},
+        )
     if args.epochs:
         plan.epochs = args.epochs
     plan.threads = args.threads
     out = Path(args.out) if args.out else paths.results_dir() / ("" if plan.name == "full" else plan.name)
     jobs = args.jobs if args.jobs is not None else (2 if (os.cpu_count() or 1) >= 2 else 1)
-    res = reproduce(
-        plan, out, jobs=jobs, progress=not args.no_progress, figures_dir=args.figures, skip=args.skip
-    )
+    skip = list(args.skip)
+    if args.only:
+        skip += [x for x in ("ablation", "k", "lambda", "latency") if x not in args.only]
+        if args.only == ["latency"]:
+            from pcm_lite.experiments import latency_table
+            from pcm_lite.utils import set_threads
+
+            set_threads(args.threads)
+            fig = Path(args.figures) if args.figures else out / "figures"
+            res = latency_table(plan, out, fig)
+            print(res["text"])
+            print(f"wrote {res['markdown']} and {res['csv']}")
+            return 0
+    res = reproduce(plan, out, jobs=jobs, progress=not args.no_progress, figures_dir=args.figures, skip=skip)
     h = res["headline"]
     print(
         f"\nPCM-lite unseen minFDE6 {h['pcm_minFDE6']:.3f} m; margin vs Wayformer-lite "
