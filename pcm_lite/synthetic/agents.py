@@ -82,28 +82,50 @@ class Pedestrians:
         self.length = rng.uniform(0.4, 0.7, self.n)
         self.width = rng.uniform(0.45, 0.75, self.n)
         self.height = rng.uniform(1.5, 1.9, self.n)
+        # step() bookkeeping: crossers not yet committed, the gate test threshold, whether v == vdes
+        self._pending = self.cw >= 0
+        self._gate_at = self.gate - 0.3
+        self._is_cross = self.cw >= 0
+        self._s_max = (self.path.shape[1] - 1) * PED_STEP
+        self._steady = True
 
     def occupied(self) -> np.ndarray:
         """``(n_crosswalks,)`` bool: someone is on the crosswalk now."""
-        occ = np.zeros(self.n_cw, bool)
-        on = (self.cw >= 0) & (self.s >= self.on) & (self.s <= self.off)
+        return self._occupied_ext()[:-1].copy()
+
+    def _occupied_ext(self) -> np.ndarray:
+        """:meth:`occupied` with one more entry, always False (for the gather of "no crosswalk" = -1)."""
+        occ = np.zeros(self.n_cw + 1, bool)
+        on = self._is_cross & (self.s >= self.on) & (self.s <= self.off)
         occ[self.cw[on]] = True
         return occ
 
     def step(self, dt: float, veh_xy: np.ndarray, veh_v: np.ndarray, veh_active: np.ndarray) -> None:
         """Advance by ``dt``; crossers wait at the curb while a moving vehicle is near their crosswalk."""
+        self._step(dt, veh_xy[:, 0], veh_xy[:, 1], veh_v, veh_active)
+
+    def _step(
+        self, dt: float, x: np.ndarray, y: np.ndarray, veh_v: np.ndarray, veh_active: np.ndarray
+    ) -> None:
+        """:meth:`step` with the vehicle positions as two ``(N,)`` arrays (what the simulation holds)."""
         if not self.n:
             return
-        at_gate = (self.cw >= 0) & (self.s >= self.gate - 0.3) & ~self.committed
-        if at_gate.any() and len(veh_xy):
+        at_gate = (self.s >= self._gate_at) & self._pending  # crossers at the curb, not yet committed
+        waiting = bool(at_gate.any())
+        if waiting and len(x):
             c = self.cw_center[self.cw[at_gate]]  # (n_g, 2)
-            d = np.hypot(*(c[:, None] - veh_xy[None]).transpose(2, 0, 1))  # (n_g, N)
-            busy = ((d < 6.0 + 3.0 * veh_v[None]) & (veh_v[None] > 1.0) & veh_active[None]).any(axis=1)
-            self.committed[np.flatnonzero(at_gate)[~busy]] = True
-        go = ~at_gate | self.committed
-        target = np.where(go, self.vdes, 0.0)
-        self.v += np.clip(target - self.v, -1.5 * dt, 1.0 * dt)
-        self.s = np.minimum(self.s + self.v * dt, (self.path.shape[1] - 1) * PED_STEP)
+            d = np.hypot(c[:, 0, None] - x[None], c[:, 1, None] - y[None])  # (n_g, N)
+            moving = (veh_v > 1.0) & veh_active
+            busy = ((d < (6.0 + 3.0 * veh_v)[None]) & moving[None]).any(axis=1)
+            go_now = at_gate.nonzero()[0][~busy]
+            self.committed[go_now] = True
+            self._pending[go_now] = False
+        if waiting or not self._steady:  # else every v == vdes and the update below adds 0
+            go = ~at_gate | self.committed
+            target = np.where(go, self.vdes, 0.0)
+            self.v += np.minimum(np.maximum(target - self.v, -1.5 * dt), 1.0 * dt)
+            self._steady = bool((self.v == self.vdes).all())
+        self.s = np.minimum(self.s + self.v * dt, self._s_max)
 
     def states(self, s: np.ndarray, v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions ``(n, T, 2)`` (with a small gait sway) and headings ``(n, T)`` for recorded arcs ``s``

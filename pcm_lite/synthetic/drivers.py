@@ -18,6 +18,8 @@ served). Introduced in ``notebooks/01_scenarios.ipynb``.
 
 from __future__ import annotations
 
+from bisect import bisect_right
+
 import numpy as np
 
 from pcm_lite.synthetic.cities import CityPreset
@@ -40,6 +42,11 @@ def _clip(x, lo, hi):
     return np.minimum(np.maximum(x, lo), hi)
 
 
+def _fclip(x: float, lo: float, hi: float) -> float:
+    """``float(np.clip(x, lo, hi))`` for one number (the same value, without numpy's per-call cost)."""
+    return float(min(max(x, lo), hi))
+
+
 def _agent_params(city: CityPreset, rng: np.random.Generator, kind: str) -> dict:
     """Draw size and driver parameters for one vehicle or cyclist."""
     if kind == "cyclist":
@@ -49,7 +56,7 @@ def _agent_params(city: CityPreset, rng: np.random.Generator, kind: str) -> dict
             width=rng.uniform(0.6, 0.8),
             height=rng.uniform(1.6, 1.9),
             wheelbase=1.1,
-            vmax=float(np.clip(rng.normal(5.0, 0.8), 3.0, 7.5)),
+            vmax=_fclip(rng.normal(5.0, 0.8), 3.0, 7.5),
             factor=10.0,
             T=1.0,
             s0=1.5,
@@ -61,16 +68,16 @@ def _agent_params(city: CityPreset, rng: np.random.Generator, kind: str) -> dict
             steer=0.7,
         )
     heavy = rng.random() < city.heavy_fraction
-    length = rng.uniform(9.5, 12.0) if heavy else float(np.clip(rng.normal(4.6, 0.35), 3.8, 5.6))
+    length = rng.uniform(9.5, 12.0) if heavy else _fclip(rng.normal(4.6, 0.35), 3.8, 5.6)
     return dict(
         kind=kind,
         length=length,
-        width=2.5 if heavy else float(np.clip(rng.normal(1.9, 0.1), 1.6, 2.2)),
-        height=3.2 if heavy else float(np.clip(rng.normal(1.6, 0.15), 1.3, 2.1)),
+        width=2.5 if heavy else _fclip(rng.normal(1.9, 0.1), 1.6, 2.2),
+        height=3.2 if heavy else _fclip(rng.normal(1.6, 0.15), 1.3, 2.1),
         wheelbase=length * (0.55 if heavy else 0.6),
         vmax=1e3,
-        factor=float(np.clip(rng.normal(*city.desired_speed_factor), 0.75, 1.35)) * (0.9 if heavy else 1.0),
-        T=float(np.clip(rng.normal(*city.time_headway), 0.6, 3.0)),
+        factor=_fclip(rng.normal(*city.desired_speed_factor), 0.75, 1.35) * (0.9 if heavy else 1.0),
+        T=_fclip(rng.normal(*city.time_headway), 0.6, 3.0),
         s0=city.min_gap * rng.uniform(0.8, 1.2),
         a=city.max_accel * rng.uniform(0.8, 1.2) * (0.6 if heavy else 1.0),
         b=city.comfort_decel * rng.uniform(0.85, 1.15),
@@ -84,6 +91,7 @@ def _agent_params(city: CityPreset, rng: np.random.Generator, kind: str) -> dict
 def spawn(net: Network, city: CityPreset, rng: np.random.Generator, duration: float) -> list[dict]:
     """Initial vehicles and cyclists on road lanes, plus vehicles that enter at the border later."""
     lens = net.lane_lengths()
+    arcs = net.lane_arcs()
     specs: list[dict] = []
     for li, ln in enumerate(net.lanes):
         if ln.kind != "road":
@@ -91,11 +99,11 @@ def spawn(net: Network, city: CityPreset, rng: np.random.Generator, duration: fl
         taken: list[float] = []
         n_v = rng.poisson(city.vehicle_density * lens[li] / 1000.0)
         n_c = rng.poisson(city.cyclists * lens[li] / 2000.0) if ln.k == ln.n - 1 else 0
-        arc = arclength(ln.pts)
+        arc = arcs[li]
         for kind, n in (("vehicle", n_v), ("cyclist", n_c)):
             end = lens[li] - (12.0 if ln.end_j >= 0 else 3.0)  # front bumper well before the stop line
             for a in rng.uniform(0, max(end, 0.5), size=n if end > 0 else 0):
-                k = min(int(np.searchsorted(arc, a)), len(arc) - 1)
+                k = min(int(arc.searchsorted(a)), len(arc) - 1)
                 p, tv = ln.pts[k], ln.pts[min(k + 1, len(arc) - 1)] - ln.pts[max(k - 1, 0)]
                 if np.abs(p).max() > net.map_half and p @ tv > 0:
                     continue  # outside the written map and driving away from it: never seen
@@ -109,15 +117,33 @@ def spawn(net: Network, city: CityPreset, rng: np.random.Generator, duration: fl
     return specs
 
 
-def _route(net: Network, lens: np.ndarray, lane: int, need: float, probs: dict, rng) -> list[int]:
+def _turn_cdf(net: Network, li: int, probs: dict) -> list[float]:
+    """Cumulative turn distribution over the exits of road lane ``li``, built as ``rng.choice`` builds it."""
+    w = np.array([probs[net.lanes[c].turn] for c in net.lanes[li].exit]) + 1e-9
+    cdf = (w / w.sum()).cumsum()
+    cdf /= cdf[-1]
+    return cdf.tolist()
+
+
+def _route(
+    net: Network, lens: np.ndarray, lane: int, need: float, probs: dict, rng, cdfs: dict | None = None
+) -> list[int]:
+    """Lane sequence from ``lane`` until ``need`` metres are covered; turns drawn with ``probs``.
+
+    A turn is drawn as ``rng.choice(len(w), p=w / w.sum())`` would draw it (one ``rng.random()`` against the
+    same cumulative distribution), with the distributions cached per lane in ``cdfs`` (per ``probs``).
+    """
+    cdfs = {} if cdfs is None else cdfs
     seq, total = [lane], lens[lane]
     while total < need:
         ln = net.lanes[seq[-1]]
         if not ln.exit:
             break
         if ln.kind == "road":
-            w = np.array([probs[net.lanes[c].turn] for c in ln.exit]) + 1e-9
-            nxt = ln.exit[int(rng.choice(len(w), p=w / w.sum()))]
+            cdf = cdfs.get(seq[-1])
+            if cdf is None:
+                cdf = cdfs[seq[-1]] = _turn_cdf(net, seq[-1], probs)
+            nxt = ln.exit[bisect_right(cdf, rng.random())]
         else:
             nxt = ln.exit[0]
         seq.append(nxt)
@@ -148,7 +174,6 @@ def simulate(
     N = len(specs)
     vmax_city = max(city.speed_limit_kmh, city.speed_limit_side_kmh) / 3.6 * 1.4
     P = int(np.ceil(max([s["arc0"] for s in specs], default=0) + vmax_city * duration + LOOKAHEAD))
-    q = np.arange(P, dtype=float)
     G = 8
     path = np.zeros((N, P, 2))
     lane_at = np.full((N, P), n_l, dtype=np.int64)
@@ -159,53 +184,32 @@ def simulate(
     gate_c = np.full((N, G), n_l, dtype=np.int64)
     cw_id = np.full((N, G, 2), -1, dtype=np.int64)
     cw_s = np.full((N, G, 2), 1e9)
-    probs_v = dict(zip("LSR", city.turn_probs))
-    probs_c = {"L": 0.05, "S": 0.8, "R": 0.15}
+    probs = {"vehicle": dict(zip("LSR", city.turn_probs)), "cyclist": {"L": 0.05, "S": 0.8, "R": 0.15}}
+    cdfs: dict[str, dict] = {"vehicle": {}, "cyclist": {}}  # turn distributions per lane, per agent kind
+    routes: dict[tuple[int, ...], _Route] = {}  # agents that draw the same lane sequence share its geometry
     for i, sp in enumerate(specs):
+        kind = "cyclist" if sp["kind"] == "cyclist" else "vehicle"
         seq = _route(
-            net,
-            lens,
-            sp["lane"],
-            sp["arc0"] + vmax_city * duration + LOOKAHEAD,
-            probs_c if sp["kind"] == "cyclist" else probs_v,
-            rng,
+            net, lens, sp["lane"], sp["arc0"] + vmax_city * duration + LOOKAHEAD, probs[kind], rng, cdfs[kind]
         )
-        pts = np.vstack([lanes[seq[0]].pts] + [lanes[li].pts[1:] for li in seq[1:]])
-        starts = np.concatenate([[0.0], np.cumsum(lens[seq])[:-1]])
-        arc = arclength(pts)
-        t_last = (pts[-1] - pts[-2]) / max(np.hypot(*(pts[-1] - pts[-2])), 1e-9)
-        pts = np.vstack([pts, pts[-1] + t_last * (P + 5.0 - arc[-1])])
-        arc = np.append(arc, P + 5.0)
-        starts = starts * arc[-2] / max(starts[-1] + lens[seq[-1]], 1e-9)  # consistent with the joined arc
-        path[i, :, 0], path[i, :, 1] = np.interp(q, arc, pts[:, 0]), np.interp(q, arc, pts[:, 1])
-        k = np.searchsorted(starts, q, side="right") - 1
-        seq_a = np.array(seq)
-        lane_at[i] = np.where(q <= arc[-2], seq_a[k], n_l)
-        spd = np.array([lanes[li].speed_kmh for li in seq]) / 3.6
-        limit[i] = np.minimum(spd[k] * sp["factor"], sp["vmax"])
-        g = 0
-        for kk in range(len(seq) - 1, -1, -1):
-            M[i, seq[kk]] = starts[kk]
-        for kk, li in enumerate(seq):
-            ln = lanes[li]
-            if ln.kind != "conn" or g >= G:
-                continue
-            gate_s[i, g] = starts[kk] - (4.5 if ln.cw_in >= 0 else 0.6)
-            gate_e[i, g] = starts[kk] + lens[li] + (4.0 if ln.cw_out >= 0 else 0.0)
-            gate_c[i, g] = li
-            cw_id[i, g] = (ln.cw_in, ln.cw_out)
-            cw_s[i, g] = (starts[kk] - 2.0, starts[kk] + lens[li] + 1.5)
-            g += 1
-        if sp["kind"] == "cyclist":  # ride near the right edge, or in the bike lane (then off the car lane)
-            off = np.array([lanes[li].bike_offset for li in seq])[k]
-            ker = np.ones(9) / 9.0
-            off = np.convolve(np.pad(off, 4, mode="edge"), ker, mode="valid")
+        rt = routes.get(tuple(seq))
+        if rt is None:
+            rt = routes[tuple(seq)] = _Route(net, lens, seq, P, G)
+        path[i] = rt.path
+        lane_at[i] = rt.lane_at
+        limit[i] = np.minimum(rt.spd_k * sp["factor"], sp["vmax"])
+        M[i] = rt.M
+        gate_s[i], gate_e[i], gate_c[i] = rt.gate_s, rt.gate_e, rt.gate_c
+        cw_id[i], cw_s[i] = rt.cw_id, rt.cw_s
+        if kind == "cyclist":  # ride near the right edge, or in the bike lane (then off the car lane)
+            off = rt.bike_off
             tg = np.gradient(path[i], axis=0)
             tg /= np.maximum(np.hypot(tg[:, 0], tg[:, 1]), 1e-9)[:, None]
             path[i] += off[:, None] * np.stack([tg[:, 1], -tg[:, 0]], axis=1)
             if np.any(off > city.lane_width / 2):
                 M[i] = FAR
                 lane_at[i] = np.where(off > city.lane_width / 2, n_l, lane_at[i])
+    q = np.arange(P, dtype=float)
     # --- per-agent constants
     par = {
         key: np.array([sp[key] for sp in specs], dtype=float).reshape(N)
@@ -257,6 +261,7 @@ def simulate(
     waited = np.zeros(N)
     g_prev = np.zeros(N, dtype=np.int64)
     eye = np.eye(N, dtype=bool)
+    not_eye = ~eye
     lower = np.tri(N, k=-1, dtype=bool)  # [i, j]: j < i
     conf = np.zeros((N, N), bool)  # [i, j]: the movements of i and j at their next junctions conflict
     prio = np.zeros((N, N), bool)  # [i, j]: j has right of way over i
@@ -269,42 +274,57 @@ def simulate(
         par["patience"],
     )
     b_c = par["b"]
+    # loop invariants, computed once (the same numbers the expressions below would compute each step)
+    two_b, two_sqrt_ab, two_Lw, neg_steer = 2 * b_c, 2 * sqrt_ab, 2.0 * Lw, -steer
+    gap_acc_col, s0_col, rear_row = gap_acc[:, None], s0[:, None], rear_off[None, :]
+    no_cw = np.full(N, np.inf)  # g_cw when no crosswalk is occupied (never written to)
     start_lane = np.array([sp["lane"] for sp in specs])
-    out_x, out_y = np.zeros((N, n_steps)), np.zeros((N, n_steps))
-    out_th, out_v = np.zeros((N, n_steps)), np.zeros((N, n_steps))
-    out_act = np.zeros((N, n_steps), bool)
+    same_start = start_lane[:, None] == start_lane[None, :]
+    # flat (row-major) copies for 1-D gathers: a[i, k] == a_flat[i * P + k]
+    row = ar * P
+    path_xf = np.ascontiguousarray(path[..., 0]).ravel()
+    path_yf = np.ascontiguousarray(path[..., 1]).ravel()
+    tg_xf = np.ascontiguousarray(tg[..., 0]).ravel()
+    tg_yf = np.ascontiguousarray(tg[..., 1]).ravel()
+    lane_atf, envf = lane_at.ravel(), env.ravel()
+    Mf, row_M, row_N = M.ravel(), ar * (n_l + 1), ar * N
+    # the recording, step-major while simulating (transposed at the end)
+    out_x, out_y = np.zeros((n_steps, N)), np.zeros((n_steps, N))
+    out_th, out_v = np.zeros((n_steps, N)), np.zeros((n_steps, N))
+    out_act = np.zeros((n_steps, N), bool)
     n_p = peds.n if peds is not None else 0
-    ped_s, ped_v = np.zeros((n_p, n_steps)), np.zeros((n_p, n_steps))
+    ped_s, ped_v = np.zeros((n_steps, n_p)), np.zeros((n_steps, n_p))
     any_allway = bool(net.allway.any())
-    path_x, path_y, tg_x, tg_y = path[..., 0], path[..., 1], tg[..., 0], tg[..., 1]
     for t in range(n_steps):
         # drivers decide every CONTROL_EVERY steps; steering and acceleration are held in between
         if t % CONTROL_EVERY == 0:
             # progress along the route: project the rear axle on the path (one Newton step)
             k = _clip(s.astype(int), 0, P - 2)
             f = s - k
-            px = path_x[ar, k] + f * (path_x[ar, k + 1] - path_x[ar, k])
-            py = path_y[ar, k] + f * (path_y[ar, k + 1] - path_y[ar, k])
-            s = _clip(s + (x - px) * tg_x[ar, k] + (y - py) * tg_y[ar, k], 0.0, P - 2.0)
+            ik = row + k
+            x0, y0 = path_xf.take(ik), path_yf.take(ik)
+            px = x0 + f * (path_xf.take(ik + 1) - x0)
+            py = y0 + f * (path_yf.take(ik + 1) - y0)
+            s = _clip(s + (x - px) * tg_xf.take(ik) + (y - py) * tg_yf.take(ik), 0.0, P - 2.0)
             k = s.astype(int)
+            ik = row + k
+            s_front = s + front_off
             # leader: other agents on lanes that lie ahead on my route (FAR: lane not on my route)
-            lj = lane_at[ar, k]
-            own = np.where(
-                lj < n_l, M[ar, lj], 0.0
-            )  # j's arc where its current lane starts (0 off the lane graph)
+            lj = lane_atf.take(ik)
+            own = np.where(lj < n_l, Mf.take(row_M + lj), 0.0)  # j's arc where its lane starts (0: off graph)
             rel = M[:, lj] + (s - own - s[:, None])  # (N, N) j's rear axle ahead of mine along my route
-            ok = (rel > 0.1) & (rel < 100.0) & (active[None, :] & ~eye)
-            gap = np.where(ok, rel + rear_off[None, :], np.inf)
-            jl = np.argmin(gap, axis=1)
-            g_lead = gap[ar, jl] - front_off
+            ok = (rel > 0.1) & (rel < 100.0) & (active[None, :] & not_eye)
+            gap = np.where(ok, rel + rear_row, np.inf)
+            jl = gap.argmin(axis=1)
+            g_lead = gap.ravel().take(row_N + jl) - front_off
             if t == 0:  # start near the IDM equilibrium behind the leader (no braking transient)
                 v = np.minimum(v, np.maximum(g_lead - s0, 0.0) / T_h)
-            v_lead = v[jl]
+            v_lead = v.take(jl)
             # dormant agents enter when their entry is clear
             if not active.all():
                 wake = ~active & (t * DT >= par["t_spawn"]) & (g_lead > 12.0)
                 if wake.any():
-                    twin = wake[None, :] & lower & (start_lane[:, None] == start_lane[None, :])
+                    twin = wake[None, :] & lower & same_start
                     active |= wake & ~twin.any(axis=1)  # one entry per lane and step
             # junction right of way
             g = np.minimum((gate_e < (s + rear_off)[:, None]).sum(axis=1), G - 1)
@@ -315,12 +335,15 @@ def simulate(
                 ch = _nz(new_gate) if t else ar
                 conf[ch, :], conf[:, ch] = net.conflict[gc[ch, None], gc], net.conflict[gc[:, None], gc[ch]]
                 prio[ch, :], prio[:, ch] = net.priority[gc[ch, None], gc], net.priority[gc[:, None], gc[ch]]
-                conf &= ~eye
+                conf &= not_eye
                 conf_prio = conf & prio
                 gs, stop_req, has_gate = gate_s[ar, g], net.must_stop[gc], gc < n_l
+                not_stop_req = ~stop_req
                 aw = net.allway[gc]
+                any_aw = any_allway and aw.any()
+                cw_ids, cw_arcs = cw_id[ar, g], cw_s[ar, g] - 1.5  # (N, 2) crosswalks around the next gate
             g_prev = g
-            d = gs - (s + front_off)  # front bumper to the stop line
+            d = gs - s_front  # front bumper to the stop line
             live = active & has_gate
             inside = (d <= 0.0) & live
             appr = (d > 0.0) & (d < 110.0) & live
@@ -329,11 +352,11 @@ def simulate(
             if just_stopped.any():
                 stopped_at[just_stopped] = t
                 stopped = stopped | just_stopped
-            eta = d / np.maximum(v, 1.0)
             # blocked by a conflicting movement inside, or by one with priority arriving within my gap
             a_idx = _nz(appr)
-            blocked = (conf_prio[:, a_idx] & (eta[a_idx][None, :] < gap_acc[:, None])).any(axis=1)
-            if any_allway and aw.any():  # all-way stops: whoever stopped first goes first
+            eta = d.take(a_idx) / np.maximum(v.take(a_idx), 1.0)
+            blocked = (conf_prio[:, a_idx] & (eta[None, :] < gap_acc_col)).any(axis=1)
+            if any_aw:  # all-way stops: whoever stopped first goes first
                 w_idx = _nz(appr & stopped)
                 fcfs = (conf[:, w_idx] & (stopped_at[w_idx][None, :] < stopped_at[:, None])).any(axis=1)
                 blocked = np.where(aw, fcfs, blocked)
@@ -345,12 +368,12 @@ def simulate(
                 wi = waited[i_idx][None, :]
                 first = (wi > waited[:, None]) | ((wi == waited[:, None]) & lower[:, i_idx])
                 blocked &= ~(impatient & ~(conf[:, i_idx] & first).any(axis=1))
-            permitted = ~blocked & ~busy & (~stop_req | stopped)
+            permitted = ~blocked & ~busy & (not_stop_req | stopped)
             # ties (two conflicting drivers cleared in the same step): the lower index goes first
             c_idx = _nz(appr & permitted & ~committed)
             if len(c_idx):
                 permitted &= ~(conf[:, c_idx] & lower[:, c_idx]).any(axis=1) | committed
-            committed |= appr & permitted & (d < np.maximum(3.0, v * v / (2 * b_c) + 2.0))
+            committed |= appr & permitted & (d < np.maximum(3.0, v * v / two_b + 2.0))
             closed = appr & ~committed & ~permitted
             stop_now = appr & stop_req & ~stopped
             g_gate = np.where(closed | stop_now, d + s0 - 0.5, np.inf)
@@ -369,55 +392,120 @@ def simulate(
                     )
                 )
             # crosswalks occupied by pedestrians
-            g_cw = np.full(N, np.inf)
-            if peds is not None and peds.n:
-                occ = np.append(peds.occupied(), False)
-                ids, arcs = cw_id[ar, g], cw_s[ar, g]  # (N, 2)
-                dcw = arcs - 1.5 - (s + front_off)[:, None]
-                hit = occ[ids] & (dcw > -0.5)
-                g_cw = np.where(hit, dcw + s0[:, None], np.inf).min(axis=1)
+            g_cw = no_cw
+            if n_p:
+                occ = peds._occupied_ext()  # (n_crosswalks + 1,), the last entry (no crosswalk) False
+                if occ.any():
+                    dcw = cw_arcs - s_front[:, None]
+                    hit = occ[cw_ids] & (dcw > -0.5)
+                    g_cw = np.where(hit, dcw + s0_col, np.inf).min(axis=1)
             if trace is not None:
                 trace[-1].update(g_gate=g_gate.copy(), g_cw=g_cw.copy())
             # IDM
-            v0 = np.maximum(env[ar, k], 0.5)
+            v0 = np.maximum(envf.take(ik), 0.5)
             r = v / v0
             free = 1.0 - (r * r) * (r * r)
-            s_star = s0 + np.maximum(0.0, v * T_h + v * (v - v_lead) / (2 * sqrt_ab))
+            vT = v * T_h
+            s_star = s0 + np.maximum(0.0, vT + v * (v - v_lead) / two_sqrt_ab)
             inter = s_star / np.maximum(g_lead, 0.1)
             inter = inter * inter
-            s_stop = s0 + np.maximum(0.0, v * T_h + v * v / (2 * sqrt_ab))
+            s_stop = s0 + np.maximum(0.0, vT + v * v / two_sqrt_ab)
             i2 = s_stop / np.maximum(np.minimum(g_gate, g_cw), 0.1)
             inter = np.maximum(inter, i2 * i2)
             a_cmd = _clip(a_max * (free - inter), -8.0, a_max)
             acc = acc + _clip(a_cmd - acc, -15.0 * DT_C, 5.0 * DT_C)  # jerk limits (m/s^3)
             # pure pursuit towards a point L_d ahead
             ld = _clip(0.5 * v + 3.5, 4.0, 16.0)
-            kt = np.minimum((s + ld).astype(int), P - 1)
-            dx, dy = path[ar, kt, 0] - x, path[ar, kt, 1] - y
+            ikt = row + np.minimum((s + ld).astype(int), P - 1)
+            dx, dy = path_xf.take(ikt) - x, path_yf.take(ikt) - y
             alpha = np.arctan2(dy, dx) - th
             dist = np.maximum(np.hypot(dx, dy), 1.0)
-            d_cmd = _clip(np.arctan2(2.0 * Lw * np.sin(alpha), dist), -steer, steer)
+            d_cmd = _clip(np.arctan2(two_Lw * np.sin(alpha), dist), neg_steer, steer)
             delta = delta + _clip(d_cmd - delta, -0.8 * DT_C, 0.8 * DT_C)  # steering rate 0.8 rad/s
             yaw_k = np.tan(delta) / Lw  # yaw rate per unit speed, theta' = v tan(delta) / L
+            # held until the next decision: dt-scaled speed change (active agents only)
+            mv = active * DT
+            mv_acc = mv * acc
+            half_mv_acc = 0.5 * mv * acc
         # record, then integrate the kinematic bicycle model
-        out_x[:, t], out_y[:, t], out_th[:, t], out_v[:, t], out_act[:, t] = x, y, th, v, active
-        if peds is not None and peds.n:
-            ped_s[:, t], ped_v[:, t] = peds.s, peds.v
-            peds.step(DT, np.stack([x, y], 1), v, active)
+        out_x[t], out_y[t], out_th[t], out_v[t], out_act[t] = x, y, th, v, active
+        if n_p:
+            ped_s[t], ped_v[t] = peds.s, peds.v
+            peds._step(DT, x, y, v, active)
         # kinematic bicycle model, one midpoint (RK2) step per dt
-        mv = active * DT
-        v_mid = np.maximum(v + 0.5 * mv * acc, 0.0)
+        v_mid = np.maximum(v + half_mv_acc, 0.0)
         vd = v_mid * mv
         th_mid = th + 0.5 * vd * yaw_k
         x = x + vd * np.cos(th_mid)
         y = y + vd * np.sin(th_mid)
         th = th + vd * yaw_k
-        v = np.maximum(v + mv * acc, 0.0)
+        v = np.maximum(v + mv_acc, 0.0)
     ped_xy, ped_th = (
-        peds.states(ped_s, ped_v, np.arange(n_steps) * DT)
+        peds.states(np.ascontiguousarray(ped_s.T), np.ascontiguousarray(ped_v.T), np.arange(n_steps) * DT)
         if n_p
         else (np.zeros((0, n_steps, 2)), np.zeros((0, n_steps)))
     )
+
+    def rec(a: np.ndarray) -> np.ndarray:  # (n_steps, N) -> (N, n_steps), C-contiguous like the other arrays
+        return np.ascontiguousarray(a.T)
+
     return dict(
-        x=out_x, y=out_y, theta=out_th, v=out_v, active=out_act, params=specs, ped_xy=ped_xy, ped_theta=ped_th
+        x=rec(out_x),
+        y=rec(out_y),
+        theta=rec(out_th),
+        v=rec(out_v),
+        active=rec(out_act),
+        params=specs,
+        ped_xy=ped_xy,
+        ped_theta=ped_th,
     )
+
+
+class _Route:
+    """The geometry of one lane sequence (shared by every agent that draws it; cyclists offset it later)."""
+
+    def __init__(self, net: Network, lens: np.ndarray, seq: list[int], P: int, G: int):
+        lanes, n_l = net.lanes, len(net.lanes)
+        q = np.arange(P, dtype=float)
+        pts = np.vstack([lanes[seq[0]].pts] + [lanes[li].pts[1:] for li in seq[1:]])
+        starts = np.concatenate([[0.0], np.cumsum(lens[seq])[:-1]])
+        arc = arclength(pts)
+        t_last = (pts[-1] - pts[-2]) / max(np.hypot(*(pts[-1] - pts[-2])), 1e-9)
+        pts = np.vstack([pts, pts[-1] + t_last * (P + 5.0 - arc[-1])])
+        arc = np.append(arc, P + 5.0)
+        starts = starts * arc[-2] / max(starts[-1] + lens[seq[-1]], 1e-9)  # consistent with the joined arc
+        self.path = np.empty((P, 2))
+        self.path[:, 0], self.path[:, 1] = np.interp(q, arc, pts[:, 0]), np.interp(q, arc, pts[:, 1])
+        k = np.searchsorted(starts, q, side="right") - 1
+        seq_a = np.array(seq)
+        self.lane_at = np.where(q <= arc[-2], seq_a[k], n_l)
+        self.spd_k = (np.array([lanes[li].speed_kmh for li in seq]) / 3.6)[k]
+        self.M = np.full(n_l + 1, FAR)
+        for kk in range(len(seq) - 1, -1, -1):
+            self.M[seq[kk]] = starts[kk]
+        self.gate_s, self.gate_e = np.full(G, 1e9), np.full(G, 1e9)
+        self.gate_c = np.full(G, n_l, dtype=np.int64)
+        self.cw_id, self.cw_s = np.full((G, 2), -1, dtype=np.int64), np.full((G, 2), 1e9)
+        g = 0
+        for kk, li in enumerate(seq):
+            ln = lanes[li]
+            if ln.kind != "conn" or g >= G:
+                continue
+            self.gate_s[g] = starts[kk] - (4.5 if ln.cw_in >= 0 else 0.6)
+            self.gate_e[g] = starts[kk] + lens[li] + (4.0 if ln.cw_out >= 0 else 0.0)
+            self.gate_c[g] = li
+            self.cw_id[g] = (ln.cw_in, ln.cw_out)
+            self.cw_s[g] = (starts[kk] - 2.0, starts[kk] + lens[li] + 1.5)
+            g += 1
+        self._bike = [lanes[li].bike_offset for li in seq]
+        self._k = k
+        self._bike_off: np.ndarray | None = None
+
+    @property
+    def bike_off(self) -> np.ndarray:
+        """``(P,)`` a cyclist's lateral offset to the right of the lane centre (smoothed over 9 m)."""
+        if self._bike_off is None:
+            off = np.array(self._bike)[self._k]
+            ker = np.ones(9) / 9.0
+            self._bike_off = np.convolve(np.pad(off, 4, mode="edge"), ker, mode="valid")
+        return self._bike_off

@@ -21,6 +21,7 @@ PARK_W = 2.4  #: parking lane width (m)
 SIDEWALK_OFF = 1.8  #: sidewalk walking line beyond the curb (m)
 CROSSWALK_W = 3.0  #: crosswalk depth along the road (m)
 TURN_DEG = 35.0  #: heading change above which a movement is a turn
+_DEG_150, _DEG_TURN = float(np.deg2rad(150)), float(np.deg2rad(TURN_DEG))
 
 
 class LayoutError(RuntimeError):
@@ -30,8 +31,27 @@ class LayoutError(RuntimeError):
 # ----------------------------------------------------------------------------------------------- geometry hel
 def arclength(pts: np.ndarray) -> np.ndarray:
     """Cumulative arc length of a polyline ``(N, 2)`` -> ``(N,)`` starting at 0."""
-    seg = np.hypot(*(pts[1:] - pts[:-1]).T)
-    return np.concatenate([[0.0], np.cumsum(seg)])
+    d = pts[1:] - pts[:-1]  # (N-1, 2)
+    out = np.empty(len(pts))
+    if len(out):
+        out[0] = 0.0
+        np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=out[1:])
+    return out
+
+
+def _linspace(a: float, b: float, n: int) -> np.ndarray:
+    """``np.linspace(a, b, n)`` for float scalars and ``n >= 2``: the same bits, minus its overhead."""
+    delta = float(b) - float(a)
+    y = np.arange(n, dtype=float)
+    step = delta / (n - 1)
+    if step == 0:
+        y /= n - 1
+        y *= delta
+    else:
+        y *= step
+    y += a
+    y[-1] = b
+    return y
 
 
 def resample(pts: np.ndarray, step: float, s0: float = 0.0, s1: float | None = None) -> np.ndarray:
@@ -39,8 +59,10 @@ def resample(pts: np.ndarray, step: float, s0: float = 0.0, s1: float | None = N
     s = arclength(pts)
     s1 = s[-1] if s1 is None else s1
     n = max(2, int(np.ceil((s1 - s0) / step - 1e-9)) + 1)
-    q = np.linspace(s0, s1, n)
-    return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], axis=1)
+    q = _linspace(s0, s1, n)
+    out = np.empty((n, 2))
+    out[:, 0], out[:, 1] = np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])
+    return out
 
 
 def tangents(pts: np.ndarray) -> np.ndarray:
@@ -81,11 +103,16 @@ def bezier(p0, t0, p1, t1, step: float = 1.0) -> np.ndarray:
 
 def _clip_square(pts: np.ndarray, half: float) -> np.ndarray | None:
     """Longest run of points inside ``|x|, |y| <= half`` (None if fewer than 2)."""
-    if np.abs(pts).max() <= half:
+    a = np.abs(pts)
+    m = np.maximum(a[:, 0], a[:, 1])  # (N,) the larger coordinate of each point
+    if m.max() <= half:
         return pts
-    inside = np.all(np.abs(pts) <= half, axis=1)
-    if inside.sum() < 2:
+    inside = m <= half
+    idx = inside.nonzero()[0]
+    if len(idx) < 2:
         return None
+    if idx[-1] - idx[0] + 1 == len(idx):  # one run (the usual case)
+        return pts[idx[0] : idx[-1] + 1]
     idx = np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(np.int8), [0]])))
     starts, ends = idx[::2], idx[1::2]
     k = int(np.argmax(ends - starts))
@@ -153,10 +180,16 @@ class Network:
     half: float  #: half-size of the simulated square
     map_half: float  #: half-size of the written square
 
+    def lane_arcs(self) -> list[np.ndarray]:
+        """Cumulative arc length (:func:`arclength`) of every lane's points (cached)."""
+        if getattr(self, "_lane_arc", None) is None or len(self._lane_arc) != len(self.lanes):
+            self._lane_arc = [arclength(ln.pts) for ln in self.lanes]
+        return self._lane_arc
+
     def lane_lengths(self) -> np.ndarray:
         """``(n_lanes,)`` arc length of every lane (cached)."""
         if getattr(self, "_lane_len", None) is None or len(self._lane_len) != len(self.lanes):
-            self._lane_len = np.array([arclength(ln.pts)[-1] for ln in self.lanes])
+            self._lane_len = np.array([arc[-1] for arc in self.lane_arcs()])
         return self._lane_len
 
 
@@ -295,14 +328,28 @@ def _t_streets(city, rng, parents, half, n, prio, side=0, spacing=None) -> list[
 
 
 # ---------------------------------------------------------------------------------------------------- junctio
-def _crossings(a: np.ndarray, b: np.ndarray, step: int = 8) -> list[tuple[float, float, np.ndarray]]:
-    """Crossings of two dense polylines: (arc on a, arc on b, point)."""
-    lo, hi = np.maximum(a.min(0), b.min(0)), np.minimum(a.max(0), b.max(0))
-    if np.any(lo > hi):
-        return []
+def _crossings(
+    a: np.ndarray,
+    b: np.ndarray,
+    step: int = 8,
+    arc_a: np.ndarray | None = None,
+    arc_b: np.ndarray | None = None,
+    box_a: tuple[np.ndarray, np.ndarray] | None = None,
+    box_b: tuple[np.ndarray, np.ndarray] | None = None,
+) -> list[tuple[float, float, np.ndarray]]:
+    """Crossings of two dense polylines: (arc on a, arc on b, point).
+
+    ``arc_a`` / ``arc_b`` (``arclength`` of ``a`` / ``b``) and ``box_a`` / ``box_b`` (``(min(0), max(0))``)
+    may be passed when the caller already has them (the same numbers, computed once per street).
+    """
+    amin, amax = box_a if box_a is not None else (a.min(0), a.max(0))
+    bmin, bmax = box_b if box_b is not None else (b.min(0), b.max(0))
+    if amin[0] > bmax[0] or amin[1] > bmax[1] or bmin[0] > amax[0] or bmin[1] > amax[1]:
+        return []  # the bounding boxes do not overlap
     ia = np.r_[np.arange(0, len(a) - 1, step), len(a) - 1]
     ib = np.r_[np.arange(0, len(b) - 1, step), len(b) - 1]
-    sa, sb = arclength(a)[ia], arclength(b)[ib]
+    sa = (arclength(a) if arc_a is None else arc_a)[ia]
+    sb = (arclength(b) if arc_b is None else arc_b)[ib]
     p, r = a[ia[:-1]], a[ia[1:]] - a[ia[:-1]]  # (na, 2)
     q, s = b[ib[:-1]], b[ib[1:]] - b[ib[:-1]]  # (nb, 2)
     rxs = r[:, None, 0] * s[None, :, 1] - r[:, None, 1] * s[None, :, 0]  # (na, nb)
@@ -344,13 +391,15 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
     Tg: list[np.ndarray] = []
     junctions: list[dict] = []
     cuts: list[list[tuple[float, int]]] = []
+    boxes: list[tuple[np.ndarray, np.ndarray]] = []
     for cand in candidates:
         cs, ct = arclength(cand.pts), tangents(cand.pts)
+        cbox = (cand.pts.min(0), cand.pts.max(0))
         new: list[tuple[int, float, float, np.ndarray, float]] = []
         overpasses: list[tuple[int, np.ndarray]] = []
         ok = True
         for i, st in enumerate(streets):
-            for sa, sb, pt in _crossings(st.pts, cand.pts):
+            for sa, sb, pt in _crossings(st.pts, cand.pts, arc_a=S[i], arc_b=cs, box_a=boxes[i], box_b=cbox):
                 if np.any(np.abs(pt) > half - 25.0):
                     overpasses.append((i, pt))
                     continue  # crossings near the simulated border stay plain overpasses
@@ -393,6 +442,7 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
         streets.append(cand)
         S.append(cs)
         Tg.append(ct)
+        boxes.append(cbox)
         cuts.append([])
         for i, sa, sb, pt, r in new:
             jid = len(junctions)
@@ -477,23 +527,34 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
                 cw_index[(a["edge"], a["end"])] = len(crosswalks)
                 crosswalks.append(_crosswalk(edges[a["edge"]], a["end"], streets, w, jid))
     n_road = len(lanes)
+    ins_at: dict[int, list[int]] = {}
+    outs_at: dict[int, list[int]] = {}
+    for li in range(n_road):
+        ins_at.setdefault(lanes[li].end_j, []).append(li)
+        outs_at.setdefault(lanes[li].start_j, []).append(li)
+    start_dir: dict[int, tuple[np.ndarray, np.floating]] = {}  # out lane -> (tangent, heading) at its start
     for jid in range(len(junctions)):
-        ins = [li for li in range(n_road) if lanes[li].end_j == jid]
-        outs = [li for li in range(n_road) if lanes[li].start_j == jid]
+        ins = ins_at.get(jid, [])
+        outs = outs_at.get(jid, [])
+        for lo in outs:
+            t1 = tangents(lanes[lo].pts[:2])[0]
+            start_dir[lo] = (t1, np.arctan2(t1[1], t1[0]))
         for li in ins:
             a_in = lanes[li]
             p0, t0 = a_in.pts[-1], tangents(a_in.pts[-2:])[-1]
+            psi0 = np.arctan2(t0[1], t0[0])
             arm_in = (a_in.edge, 1 if a_in.side == -1 else 0)
             for lo in outs:
                 b = lanes[lo]
                 arm_out = (b.edge, 0 if b.side == -1 else 1)
                 if arm_out == arm_in:
                     continue
-                p1, t1 = b.pts[0], tangents(b.pts[:2])[0]
-                dpsi = float(wrap(np.arctan2(t1[1], t1[0]) - np.arctan2(t0[1], t0[0])))
-                if abs(dpsi) > np.deg2rad(150):
+                p1 = b.pts[0]
+                t1, psi1 = start_dir[lo]
+                dpsi = float(wrap(psi1 - psi0))
+                if abs(dpsi) > _DEG_150:
                     continue
-                turn = "L" if dpsi > np.deg2rad(TURN_DEG) else ("R" if dpsi < -np.deg2rad(TURN_DEG) else "S")
+                turn = "L" if dpsi > _DEG_TURN else ("R" if dpsi < -_DEG_TURN else "S")
                 ok = {
                     "S": b.k == min(a_in.k, b.n - 1),
                     "L": a_in.k == 0 and b.k == 0,
@@ -522,7 +583,7 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
                     cw_out=cw_index.get(arm_out, -1),
                     bike_offset=a_in.bike_offset,
                     edge=a_in.edge,
-                    psi_in=float(np.arctan2(t0[1], t0[0])),
+                    psi_in=float(psi0),
                 )
                 lanes.append(c)
                 a_in.exit.append(len(lanes) - 1)
@@ -575,11 +636,13 @@ def _rules(lanes: list[Lane], junctions: list[dict], city: CityPreset):
             continue
         sub = [lanes[i].pts[::3] for i in ids]
         m = max(len(p) for p in sub)
-        P = np.full((len(ids), m, 2), np.nan)
+        P = np.full((2, len(ids), m), np.nan)  # (xy, connector, point), NaN-padded
         for k, p in enumerate(sub):
-            P[k, : len(p)] = p
-        d = np.hypot(*(P[:, None, :, None] - P[None, :, None, :]).transpose(4, 0, 1, 2, 3))
-        mind = np.nanmin(d.reshape(len(ids), len(ids), -1), axis=2)
+            P[:, k, : len(p)] = p.T
+        d = np.hypot(
+            P[0][:, None, :, None] - P[0][None, :, None, :], P[1][:, None, :, None] - P[1][None, :, None, :]
+        )  # (n, n, m, m)
+        mind = np.fmin.reduce(d.reshape(len(ids), len(ids), -1), axis=2)  # nanmin: fmin skips the padding
         ins = np.array([lanes[i].in_lane for i in ids])
         outs = np.array([lanes[i].out_lane for i in ids])
         cf = (ins[:, None] != ins[None]) & ((outs[:, None] == outs[None]) | (mind < 0.75 * city.lane_width))
