@@ -1,0 +1,569 @@
+"""Build ``notebooks/10_your_own_data.ipynb`` (run: ``python notebooks/scripts/10_your_own_data.py``).
+
+``tests/test_notebooks.py`` checks that the committed notebook equals ``build()``: edit this script, rerun it.
+CI also runs it with ``DATA_DIR=../shared/scenarionet-real`` (a folder of three real Waymo databases).
+"""
+
+from __future__ import annotations
+
+from pcm_lite.course import code, exercise, md, new_notebook, notebooks_dir, save
+
+TITLE = md(r"""
+# 10 · Your own ScenarioNet data: conversion, the pipeline on DATA_DIR
+
+The course trains and tests on four synthetic cities, but everything it builds reads the ScenarioNet format,
+the same one the paper used to put nuScenes, nuPlan and Waymo side by side (Section IV-A). This notebook
+shows how a real dataset is converted with ScenarioNet, which converter variants `pcm_lite` understands, and
+then runs the whole pipeline of the course on **a folder you choose** (`DATA_DIR`): find the databases in it,
+count what is there, canonicalise, featurise (with every skip counted), draw a scene, and evaluate the physics
+baselines and a PCM model on it -- a zero-shot test, because no model here has seen your data.
+
+**Learning goals**
+- convert Waymo / nuScenes / nuPlan with ScenarioNet's documented commands and merge databases;
+- know the on-disk variants the reader handles (and what it skips and counts);
+- point the pipeline at any folder of databases (papermill `-p DATA_DIR ...`) and read the skip report;
+- evaluate CV / CTRV and a checkpoint (or a seconds-long classroom PCM) with the four metrics on that data.
+
+**Prerequisites**: notebook 01 (format, features, `Batch`); notebook 08 for the metrics (minADE6, minFDE6,
+miss rate, brier-minFDE) -- this notebook uses them from `pcm_lite` and recalls each in one line.
+
+**Paper**: Section IV-A (datasets converted with ScenarioNet and UniTraj; cross-dataset evaluation) and IV-C
+(metrics) of `../shared/paper/pcm-paper.tex`.
+
+**Run time**: about 15 s on 2 CPU cores with the bundled sample (measured: `notebooks/manifest.json`); on your
+data it grows with `MAX_FILES`. Run it on your own folder with
+`papermill notebooks/10_your_own_data.ipynb out.ipynb -p DATA_DIR /path/to/databases`.
+""")
+
+IMPORTS = code(r"""
+import hashlib
+import os
+import pickle
+import tempfile
+import time
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import Markdown, display
+
+from pcm_lite import dataset, features, paths, scenarionet, viz
+from pcm_lite.baselines import CTRV, ConstantVelocity
+from pcm_lite.commands.inspect import collect_stats, format_stats
+from pcm_lite.config import get_config
+from pcm_lite.evaluate import METRIC_LABELS, METRICS, evaluate, markdown_table
+from pcm_lite.metrics import aggregate, compute_metrics
+from pcm_lite.train import load_checkpoint, train
+from pcm_lite.utils import check_close, seed_everything, set_threads
+""")
+
+PARAMETERS = code(r"""
+SEED: int = 0  # random seed (the classroom training run)
+FULL: bool = False  # True: every file of every database; a 10x longer classroom run at the lite model size
+THREADS: int = 2  # torch CPU threads: the course's laptop has 2 cores
+DATA_DIR: str = ""  # a ScenarioNet database or a folder of databases (empty: data/sample/<SAMPLE_CITY>/test)
+SAMPLE_CITY: str = "oldtown"  # the bundled city used when DATA_DIR is empty
+MAX_FILES: int = 100  # read at most this many scenario files per database (0 or FULL: all of them)
+CHECKPOINT: str = ""  # a pcm-lite checkpoint (best.pt) to evaluate (empty: train a tiny PCM for seconds)
+TRAIN_CITY: str = "gridtown"  # bundled city the classroom PCM trains on when CHECKPOINT is empty
+TRAIN_STEPS: int = 20  # optimiser steps of that classroom run (batch 16)
+""", tags=["parameters"])
+
+SETUP = code(r"""
+seed_everything(SEED)
+set_threads(THREADS)
+FIG_DIR = paths.generated_figures_dir()
+
+
+def resolve_data_dir(data_dir):
+    # "" -> the bundled sample; a relative path is tried in the working directory, then the repository root.
+    if not data_dir:
+        return paths.sample_dir() / SAMPLE_CITY / "test"
+    p = Path(data_dir).expanduser()
+    if not p.is_absolute() and not p.exists():
+        p = paths.repo_root() / p  # e.g. "../shared/scenarionet-real" or "data/sample/gridtown/test"
+    return p.resolve()
+
+
+data_root = resolve_data_dir(DATA_DIR)
+if not data_root.is_dir():
+    raise FileNotFoundError(f"DATA_DIR={DATA_DIR!r}: {data_root} is not a folder")
+limit = None if (FULL or MAX_FILES <= 0) else MAX_FILES
+print(f"DATA_DIR -> {data_root}; files per database: {'all' if limit is None else f'<= {limit}'}")
+
+
+def table(header, rows):
+    # Show a list of rows as a markdown table below the cell.
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
+    display(Markdown("\n".join(lines)))
+""")
+
+# ---------------------------------------------------------------------------------------------------------
+CONVERT_MD = md(r"""
+## 1. Converting a real dataset with ScenarioNet
+
+ScenarioNet (`pip install metadrive-simulator scenarionet`, plus the dataset's own toolkit: `tensorflow` +
+`waymo-open-dataset` for Waymo, `nuscenes-devkit`, `nuplan-devkit`) ships one converter per dataset. Nothing
+in this notebook downloads or converts -- run these on a machine with the raw data (ScenarioNet docs,
+"Operations"):
+
+```bash
+# Waymo Open Motion Dataset: a folder of scenario tfrecords (e.g. .../uncompressed/scenario/training_20s)
+python -m scenarionet.convert_waymo -d /data/scenarionet/waymo --raw_data_path /data/womd/training_20s \
+    --num_workers 8 [--num_files 10]           # --num_files: try a few tfrecords first
+
+# nuScenes (full 20 s logs: v1.0-mini | v1.0-trainval | v1.0-test;
+#           prediction-challenge windows of 2 s + 6 s: mini_train | mini_val | train | train_val | val)
+python -m scenarionet.convert_nuscenes -d /data/scenarionet/nuscenes --split v1.0-mini \
+    --dataroot /data/nuscenes --num_workers 8
+
+# nuPlan (.db log files)
+python -m scenarionet.convert_nuplan -d /data/scenarionet/nuplan --raw_data_path /data/nuplan/splits/mini \
+    --num_workers 8
+
+# merge several databases into one (a *merged* database: a summary + a mapping into the sub-databases)
+python -m scenarionet.merge -d /data/scenarionet/all --from /data/scenarionet/waymo /data/scenarionet/nuscenes
+
+python -m scenarionet.num -d /data/scenarionet/all   # how many scenarios
+```
+
+Each converter writes a **database**: `dataset_summary.pkl`, `dataset_mapping.pkl` and `sd_*.pkl` files
+(notebook 01, section 1), often split over `<db>/<db>_0`, `<db>_1`, ... sub-folders by worker. Then, with
+`pcm_lite`:
+
+```bash
+pcm-lite inspect /data/scenarionet/waymo --plot          # the counts below, and one scene drawn
+pcm-lite evaluate --baseline cv /data/scenarionet/nuscenes
+pcm-lite train --data /data/scenarionet/waymo ...        # see `pcm-lite train -h`
+```
+
+or this notebook: `papermill notebooks/10_your_own_data.ipynb out.ipynb -p DATA_DIR /data/scenarionet`.
+""")
+
+VARIANTS_MD = md(r"""
+## 2. The variants `pcm_lite` reads
+
+Five generations of converters were checked against real Waymo and nuScenes files
+(`../shared/scenarionet-format.md`). What differs, and what `pcm_lite.scenarionet` / `canonicalize` does:
+
+| what | variants seen | `pcm_lite` |
+| --- | --- | --- |
+| database files | summary + mapping; summary only (no mapping); neither (only `sd_*.pkl`); merged (mapping into sub-databases); summary values `{}` | missing summary rebuilt from file names, missing mapping = same folder, merged followed; a listed file missing on disk is an error, or skipped and **counted** with `skip_missing` |
+| unpickling | protocol 4, numpy 1.x or 2.x names, `defaultdict(int)`, sets | restricted unpickler: only those; anything else refused (notebook 01) |
+| `valid` | bool (Waymo) / float 0.0-1.0 (nuScenes) / `(T, 1)` (legacy) | `(T,)` bool |
+| sizes | `length`, `width` `(T,)` / `(T, 1)` / one `size` `(T, 3)` | `(T,)` each; nuScenes ego's swapped length/width **fixed and counted** |
+| positions, polylines | `(T, 3)` float32 / `(N, 2)` float64 / Python lists of lists | `(T, 2)`, `(N, 2)` float64 |
+| ids | str; int (legacy) | str |
+| object types | MetaDrive strings; nuScenes categories (`vehicle.car`, ...); Waymo int codes | VEHICLE / PEDESTRIAN / CYCLIST / OTHER |
+| map types | `CROSS_WALK` (old), `polygon` areas, one-point `STOP_SIGN`, features without geometry | `CROSSWALK`; polygons closed; points kept; no geometry **skipped and counted** |
+| top level | modern (`metadata`); legacy (no `metadata`, `ts` and `sdc_track_index` on top) | legacy adapted and counted |
+| time | 91 steps, `current_time_index` 10 (Waymo motion); 198-200 steps, index 0 (Waymo 20 s); nuScenes 10 Hz interpolated, no index | anchor $t_H$ = the index if it leaves 20 past steps, else step 20; truncated windows without an index **skipped and counted** |
+| targets | `tracks_to_predict` filled (Waymo motion); empty (20 s files) | the listed vehicles; when none are listed, every vehicle valid at $t_H$ with >= 10 future steps |
+""")  # noqa: E501
+
+# ---------------------------------------------------------------------------------------------------------
+FIND_MD = md(r"""
+## 3. The databases under `DATA_DIR`
+
+`DATA_DIR` may be one database or a folder of them (CI runs this notebook on a folder holding three real Waymo
+databases). The rule: a folder is a database if it holds `dataset_summary.pkl`, or scenario files (`sd_*.pkl`,
+`<digits>.pkl`) without one. A folder with a summary is not searched further: a merged database lists its
+sub-databases itself, and counting them again would read every scenario twice. Hidden folders are skipped.
+With more than `MAX_FILES` files, a database is read through a small *view* database whose mapping points back
+into it -- the same mechanism a merged database uses.
+""")
+
+FIND = code(r"""
+def discover_databases(root):
+    # Every ScenarioNet database at or below root (the rule above), in sorted order.
+    root = Path(root)
+    if (root / scenarionet.SUMMARY_FILE).is_file():
+        return [root]
+    entries = sorted(root.iterdir())
+    found = [root] if any(p.is_file() and scenarionet.is_scenario_file(p.name) for p in entries) else []
+    for sub in entries:
+        if sub.is_dir() and not sub.name.startswith("."):
+            found += discover_databases(sub)
+    return found
+
+
+def view_of(db, n):
+    # db itself, or (when it lists more than n files) a small database of its first n files: a summary and a
+    # mapping that point back into db -- the same trick ScenarioNet's merge uses. Kept under the cache folder.
+    summary, names, mapping = scenarionet.read_dataset_summary(db, check_file_existence=False)
+    if n is None or len(names) <= n:
+        return db
+    view = paths.cache_dir() / "views" / f"{db.name}-{hashlib.sha1(str(db).encode()).hexdigest()[:8]}-{n}"
+    view.mkdir(parents=True, exist_ok=True)
+    keep = names[:n]
+    rel = {name: os.path.relpath(scenarionet.scenario_path(db, mapping, name).parent, view) for name in keep}
+    for file, obj in ((scenarionet.SUMMARY_FILE, {k: {} for k in keep}), (scenarionet.MAPPING_FILE, rel)):
+        with open(view / file, "wb") as f:
+            pickle.dump(obj, f, protocol=4)  # plain dicts of str: readable by the restricted unpickler
+    return view
+
+
+databases = discover_databases(data_root)
+if not databases:
+    raise FileNotFoundError(f"no ScenarioNet database (dataset_summary.pkl or sd_*.pkl) under {data_root}")
+name_of = {db: (str(db.relative_to(data_root)) if db != data_root else db.name) for db in databases}
+rows = []
+for db in databases:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary, names, mapping = scenarionet.read_dataset_summary(db, skip_missing=True)
+    missing = sum(len(getattr(w.message, "missing", [])) for w in caught)
+    rows.append((name_of[db], len(names) + missing, missing, (db / scenarionet.SUMMARY_FILE).is_file(),
+                 (db / scenarionet.MAPPING_FILE).is_file(), any(v for v in mapping.values())))
+table(["database", "files listed", "listed but missing", "summary file", "mapping file", "merged"], rows)
+views = {db: view_of(db, limit) for db in databases}
+""")
+
+FIND_CHECK = code(r"""
+assert all(data_root in db.parents or db == data_root for db in databases), "databases lie under DATA_DIR"
+assert len({str(db) for db in databases}) == len(databases), "no database is listed twice"
+for db, v in views.items():
+    n = len(scenarionet.read_dataset_summary(v)[1])
+    assert limit is None or n <= limit, f"{name_of[db]}: the view should hold at most {limit} files, has {n}"
+""")
+
+COUNTS_MD = md(r"""
+## 4. What is in them: `pcm-lite inspect` counts
+
+The same report as `pcm-lite inspect DIR` (`pcm_lite.commands.inspect.collect_stats` / `format_stats`), per
+database. Look at the scenario lengths, the object types and whether `tracks_to_predict` is filled:
+""")
+
+COUNTS = code(r"""
+stats = {}
+for db in databases:
+    stats[db] = collect_stats(views[db], skip_missing=True, progress=False)
+    print(format_stats(stats[db]).replace(str(views[db]), name_of[db]), "\n")
+""")
+
+CANON_MD = md(r"""
+## 5. Canonicalisation: what was fixed, skipped or refused
+
+Every file goes through the restricted unpickler and `canonicalize`; a file that fails is named with its error
+and counted, never dropped silently. Per scenario we also see the anchor step $t_H$ the features will use
+(`features.choose_anchor`: `current_time_index` if it leaves 20 past steps, else 20) and how many targets it
+yields:
+""")
+
+CANON = code(r"""
+cfg = get_config("lite")  # the features of every model in the course: 21 past steps, 60 future, A=16, P=64
+rows, per_scenario = [], []
+for db in databases:
+    s = stats[db]
+    notes = "; ".join(f"{k}: {v}" for k, v in sorted(s["counts"].items())) or "none"
+    rows.append((name_of[db], s["read"], len(s["errors"]), len(s["missing"]), notes))
+    for sc in scenarionet.iter_scenarios(views[db], skip_missing=True):
+        targets, skipped = features.target_selection(sc, cfg.features)
+        anchor = features.choose_anchor(sc, cfg.features)
+        per_scenario.append((name_of[db], sc.id, sc.length, sc.current_time_index, anchor, len(sc.tracks),
+                             len(sc.tracks_to_predict), len(targets), dict(skipped) or "-"))
+table(["database", "read", "failed", "missing", "fixes / skips in canonicalisation"], rows)
+table(["database", "scenario", "T", "current_time_index", "anchor t_H", "tracks", "tracks_to_predict",
+       "targets", "targets skipped"], [(r[0], r[1][:24], *r[2:]) for r in per_scenario[:12]])
+if len(per_scenario) > 12:
+    print(f"... {len(per_scenario) - 12} more scenarios")
+""")
+
+CANON_CHECK = code(r"""
+assert sum(s["read"] for s in stats.values()) > 0, f"no scenario could be read under {data_root}"
+for db, s in stats.items():
+    assert s["read"] + len(s["errors"]) == s["listed"] - len(s["missing"]), (
+        f"{name_of[db]}: every listed file is read, failed or missing -- nothing lost")
+""")
+
+DATA_MD = md(r"""
+## 6. Features and the dataset: the skip report
+
+`ScenarioDataset` featurises every target of every database (agent-centric frame, polylines, masks: notebook
+01) and counts each candidate it could not use, by reason:
+""")
+
+DATA = code(r"""
+ds = dataset.ScenarioDataset([views[db] for db in databases], cfg.features, verbose=False)
+print(ds.report())
+reasons = {**features.SKIP_REASONS, "unreadable_scenario": "the file failed to read or canonicalise",
+           "missing_file": "listed in the summary, not on disk"}
+table(["skip reason", "count", "meaning"],
+      [(f"`{k}`", n, reasons.get(k, "")) for k, n in ds.skipped.most_common()] or [("none", 0, "")])
+
+
+def database_of(meta):
+    # The database (name) a sample came from: the one whose folder holds its file (views point back into it).
+    folder = Path(meta["source"]).resolve().parent
+    return next(name_of[db] for db in sorted(databases, key=lambda d: -len(d.parts))
+                if db == folder or db in folder.parents)
+
+
+groups = [database_of(m) for m in ds.meta]
+table(["database", "samples", "scenarios"],
+      [(g, n, len({m["scenario_id"] for m, gg in zip(ds.meta, groups) if gg == g}))
+       for g, n in sorted(Counter(groups).items())])
+""")
+
+DATA_CHECK = code(r"""
+assert len(ds) > 0, f"no sample could be cut from {data_root}: see the skip report above"
+assert len(groups) == len(ds) and set(groups) <= set(name_of.values()), "every sample belongs to a database"
+print(f"{len(ds)} samples from {ds.num_scenarios} scenarios in {len(databases)} database(s)")
+""")
+
+SCENE_MD = md(r"""
+## 7. One scene
+
+The scenario with the most targets, drawn as in notebook 01 (SDC red, targets orange; solid: past, dashed:
+future):
+""")
+
+SCENE = code(r"""
+best = max(per_scenario, key=lambda r: r[7])
+db = next(d for d in databases if name_of[d] == best[0])
+scene = next(sc for sc in scenarionet.iter_scenarios(views[db], skip_missing=True) if sc.id == best[1])
+t_H = features.choose_anchor(scene, cfg.features)
+fig, ax = plt.subplots(figsize=(7.5, 7.5))
+targets = [t for t, _ in features.candidate_targets(scene, cfg.features)]
+viz.plot_scenario(scene, ax=ax, t=t_H, targets=targets, radius=70,
+                  title=f"{name_of[db]}: {scene.id} at t_H = {t_H} ({t_H * scene.dt:.1f} s)")
+fig.savefig(FIG_DIR / "10_scene.png", dpi=90)
+plt.show()
+""")
+
+BASE_MD = md(r"""
+## 8. Physics baselines on your data
+
+Constant velocity (CV) and constant turn rate and velocity (CTRV) need no training, so they are the honest
+floor on any data. The four metrics (Section IV-C, notebook 08), per database, lower is better: **minADE6** /
+**minFDE6** -- the average / final distance (m) of the best of the 6 modes; **miss rate** -- share of samples
+whose minFDE6 exceeds 2 m; **brier-minFDE** -- minFDE6 + $(1 - p)^2$ with $p$ the probability given to the
+best mode.
+""")
+
+BASE = code(r"""
+def metric_rows(name, res):
+    # Table rows of one evaluation: "all", then one per database when there are several.
+    by_db = aggregate({k: res["per_sample"][k] for k in METRICS}, [database_of(m) for m in res["meta"]])
+    order = ["all"] + (sorted(g for g in by_db if g != "all") if len(by_db) > 2 else [])
+    return [{"predictor": name, "database": g, **by_db[g]} for g in order]
+
+
+COLUMNS = [("predictor", "predictor"), ("database", "database"),
+           *[(k, METRIC_LABELS[k]) for k in METRICS], ("n", "samples")]
+results = {}
+for name, predictor in (("CV", ConstantVelocity()), ("CTRV", CTRV())):
+    t0 = time.perf_counter()
+    results[name] = evaluate(predictor, None, cfg, dataset=ds)
+    print(f"{name}: {results[name]['n']} samples in {time.perf_counter() - t0:.1f} s")
+display(Markdown(markdown_table([r for n, res in results.items() for r in metric_rows(n, res)], COLUMNS)))
+""")
+
+BASE_END_MD = md(r"""
+What you should see: on the bundled `oldtown` test split CV reaches minFDE6 of about 7.4 m with a miss rate
+near 0.84 (narrow curvy streets, 6 s horizon); on the three real Waymo databases CI uses, CV gets about 3.7 m
+and CTRV is worse (about 6.3 m): a turn rate estimated from 1 s of noisy headings and held for 6 s overshoots
+when drivers straighten out. The per-database rows show how different the databases are.
+""")
+
+BASE_CHECK = code(r"""
+for name, res in results.items():
+    assert res["n"] == len(ds), f"{name}: every sample is scored"
+    assert np.isfinite(res["per_sample"]["minFDE6"]).all(), f"{name}: finite errors on every sample"
+    assert (res["per_sample"]["minADE6"] <= res["per_sample"]["minFDE6"] + 1e-6).mean() > 0.5, (
+        f"{name}: the error usually grows along the horizon, so minADE6 < minFDE6 for most samples")
+""")
+
+MODEL_MD = md(r"""
+## 9. A PCM model, zero-shot on your data
+
+With `CHECKPOINT` set (e.g. `runs/.../best.pt` from notebook 07 or `pcm-lite train`), that model is loaded
+(`weights_only=True`) with the config stored inside it and evaluated. Otherwise a **tiny PCM is trained for a
+few seconds** on the bundled `TRAIN_CITY` training split -- a classroom run that shows the pipeline end to
+end, *not* a trained model. Either way the model has never seen `DATA_DIR`.
+""")
+
+MODEL = code(r"""
+# one thread for the tiny classroom model: it gains nothing from two; on a busy machine two can be 10x slower
+model_threads = THREADS if (CHECKPOINT or FULL) else 1
+if CHECKPOINT:
+    model, mcfg, ckpt = load_checkpoint(CHECKPOINT)
+    label = f"checkpoint {Path(CHECKPOINT).name} (epoch {ckpt.get('epoch', '?')})"
+else:
+    mcfg = get_config("lite")
+    if not FULL:  # a model small enough to take a few optimiser steps in seconds on 2 cores
+        mcfg = mcfg.replace(d=32, num_heads=2, num_latents=16, dec_layers=1, ode_hidden=32, ode_step=0.5)
+    mcfg.train.batch_size, mcfg.train.seed = 16, SEED
+    steps = TRAIN_STEPS * (10 if FULL else 1)
+    run = train(mcfg, [paths.sample_dir() / TRAIN_CITY / "train"], out_dir=tempfile.mkdtemp(prefix="pcm10-"),
+                max_steps=steps, progress=False, threads=model_threads)
+    model, mcfg, ckpt = load_checkpoint(run["best"])
+    label = f"PCM, {run['steps']} steps on {TRAIN_CITY}/train ({run['wall_s']:.0f} s): classroom run"
+    print(f"trained {run['steps']} steps in {run['wall_s']:.1f} s on {run['n_train']} samples")
+same = mcfg.features == cfg.features  # reuse the samples above; a checkpoint with other sizes cuts them again
+results[label] = evaluate(model, [views[db] for db in databases], mcfg, dataset=ds if same else None,
+                          threads=model_threads)
+set_threads(THREADS)
+display(Markdown(markdown_table([r for n, res in results.items() for r in metric_rows(n, res)], COLUMNS)))
+""")
+
+MODEL_CHECK = code(r"""
+res = results[label]
+assert res["n"] > 0 and np.isfinite(res["per_sample"]["minFDE6"]).all(), "the model scores every sample"
+print(f"{label}: minFDE6 {np.mean(res['per_sample']['minFDE6']):.2f} m vs CV "
+      f"{np.mean(results['CV']['per_sample']['minFDE6']):.2f} m on {res['n']} samples of {data_root.name}")
+""")
+
+MODEL_END_MD = md(r"""
+Read the table honestly: with the default parameters the PCM row is a seconds-long classroom run on one
+synthetic city (20 steps of batch 16 on a model with d = 32), so whether it lands above or below CV says
+nothing about PCM's zero-shot quality -- its rollouts start from the bicycle-model prior of notebook 02, which
+alone is close to a physics baseline. It only shows that a checkpoint goes through the same pipeline as the
+baselines. For a real number train with notebook 07 / `pcm-lite train` (or `FULL=True` here) and pass the
+checkpoint as `CHECKPOINT`; the paper's cross-dataset tables (Section IV-D) compare exactly such rows.
+""")
+
+# ---------------------------------------------------------------------------------------------------------
+EX_MD = md("## 10. Exercises\n\nEach exercise has a cell for your code and a check cell below it: run both.")
+
+EX1 = exercise(
+    prompt=r"""
+**Exercise 1 -- find every database.** Write `find_databases(root)` returning the sorted list of database
+folders at or below `root` (as `Path`s), with the rule of section 3: a folder with `dataset_summary.pkl` is a
+database and is **not** searched further; a folder without one is a database if it holds scenario files
+(`scenarionet.is_scenario_file`), and its sub-folders are still searched; hidden folders (`.cache`, ...) are
+skipped. The check builds a small tree in a
+temporary folder (a plain database, a merged one, loose `sd_*.pkl` files, a digits-only `0.pkl`, a folder of
+other pickles) and compares.
+""",
+    solution=r"""
+def find_databases(root):
+    # Sorted database folders at or below root (the rule of section 3).
+    ### BEGIN SOLUTION
+    root = Path(root)
+    if (root / scenarionet.SUMMARY_FILE).is_file():
+        return [root]
+    entries = sorted(root.iterdir())
+    found = [root] if any(p.is_file() and scenarionet.is_scenario_file(p.name) for p in entries) else []
+    for sub in entries:
+        if sub.is_dir() and not sub.name.startswith("."):
+            found += find_databases(sub)
+    return sorted(found)
+    ### END SOLUTION
+""",
+    check=r"""
+tree = Path(tempfile.mkdtemp(prefix="pcm10-tree-"))
+
+
+def touch(rel, obj=None):  # a file in the tree: a pickled builtin dict, or a few dummy bytes
+    p = tree / rel
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_bytes(pickle.dumps(obj, protocol=4) if obj is not None else b"x")
+
+
+touch("plain/dataset_summary.pkl", {"sd_a_0.pkl": {}})
+touch("plain/dataset_mapping.pkl", {"sd_a_0.pkl": ""})
+touch("plain/sd_a_0.pkl")
+touch("merged/dataset_summary.pkl", {"sd_b_0.pkl": {}, "sd_b_1.pkl": {}})
+touch("merged/dataset_mapping.pkl", {"sd_b_0.pkl": "part_0", "sd_b_1.pkl": "part_1"})
+for i in (0, 1):
+    touch(f"merged/part_{i}/dataset_summary.pkl", {f"sd_b_{i}.pkl": {}})
+    touch(f"merged/part_{i}/sd_b_{i}.pkl")
+touch("loose/sd_c_0.pkl")
+touch("loose/deeper/0.pkl")
+touch("results/metrics.pkl", {"minADE6": 1.0})
+touch(".cache/views/sd_d_0.pkl")
+(tree / "empty").mkdir()
+want = [tree / "loose", tree / "loose" / "deeper", tree / "merged", tree / "plain"]
+got = find_databases(tree)
+assert got is not None, "find_databases should return a list"
+got = sorted(Path(p) for p in got)
+assert not any(".cache" in p.parts for p in got), "hidden folders such as .cache are skipped"
+assert tree / "results" not in got, "a folder of other pickles (results/metrics.pkl) is not a database"
+assert tree / "merged" / "part_0" not in got, "do not search inside a database that has a summary (merged)"
+assert tree / "loose" in got, "a folder with sd_*.pkl files but no summary is a database too"
+assert tree / "loose" / "deeper" in got, "keep searching below a summary-less folder (deeper/0.pkl)"
+rel = lambda ps: [str(p.relative_to(tree)) for p in ps]
+assert got == want, f"expected {rel(want)}, got {rel(got)}"
+assert sorted(find_databases(data_root)) == sorted(databases), "on DATA_DIR it finds what section 3 found"
+print("find_databases OK")
+""")
+
+EX2 = exercise(
+    prompt=r"""
+**Exercise 2 -- minADE6 by hand.** For a batch of predictions `traj` (B, m, T, >= 2), ground truth `target`
+(B, T, 2) and `target_mask` (B, T), write `min_ade(traj, target, target_mask)` returning a tensor (B,): for
+each mode the mean Euclidean distance over the **valid** steps only, then the minimum over the modes. The
+check compares it with `pcm_lite.metrics.compute_metrics` on CV's predictions for samples of `DATA_DIR`.
+""",
+    solution=r"""
+def min_ade(traj, target, target_mask):
+    # (B, m, T, >=2), (B, T, 2), (B, T) bool -> (B,) minADE over the modes, valid steps only.
+    ### BEGIN SOLUTION
+    dist = torch.linalg.norm(traj[..., :2] - target[:, None], dim=-1)  # (B, m, T) metres
+    mask = target_mask[:, None].float()  # (B, 1, T)
+    ade = (dist * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)  # (B, m)
+    return ade.min(dim=1).values
+    ### END SOLUTION
+""",
+    check=r"""
+batch = dataset.collate([ds[i] for i in range(min(32, len(ds)))])
+out = ConstantVelocity()(batch)
+got = min_ade(out["traj"], batch.target, batch.target_mask)
+want = compute_metrics(out["traj"], out["logits"], batch.target, batch.target_mask)["minADE6"]
+assert torch.is_tensor(got) and got.shape == want.shape, f"min_ade should return a tensor {tuple(want.shape)}"
+if (~batch.target_mask).any():
+    print(f"{int((~batch.target_mask).sum())} invalid future steps in this batch: the mask matters")
+check_close("min_ade vs compute_metrics['minADE6']", got, want, atol=1e-4)
+fake = torch.zeros(1, 2, 3, 2)  # two modes: one perfect, one 1 m off -- but only at an invalid step
+fake[0, 1, 2] = 1.0
+check_close("invalid steps are ignored, best mode taken", min_ade(fake, torch.zeros(1, 3, 2),
+            torch.tensor([[True, True, False]])), torch.zeros(1))
+print("min_ade OK")
+""")
+
+SUMMARY = md(r"""
+## Summary
+
+- Real data enters the course through ScenarioNet: `python -m scenarionet.convert_waymo | convert_nuscenes |
+  convert_nuplan -d DB ...`, then `python -m scenarionet.merge -d ALL --from DB1 DB2`. Any such folder -- one
+  database, a merged one, or a folder of many -- is `DATA_DIR` here.
+- `pcm_lite` reads every converter variant it has seen through a restricted unpickler, canonicalises it, and
+  counts what it fixes and skips (`pcm-lite inspect`, `ScenarioDataset.report()`); targets and the anchor step
+  follow stated rules when a file leaves them open.
+- The evaluation is the same for baselines and models: `pcm_lite.evaluate.evaluate` on a `ScenarioDataset`,
+  aggregated per database with `pcm_lite.metrics.aggregate`. A seconds-long classroom PCM does not beat CV;
+  a checkpoint from notebook 07 / `pcm-lite train` is what to evaluate here.
+- Used from `pcm_lite`: `scenarionet`, `features`, `dataset`, `evaluate`, `metrics`, `baselines`, `train`,
+  `viz`, `commands.inspect`. This is the last notebook: the course map in `notebooks/README.md` sends you back
+  to any part.
+
+## Further reading
+
+- ScenarioNet documentation, "Operations" and the per-dataset pages (Waymo, nuScenes, nuPlan); Li et al.,
+  *ScenarioNet*, NeurIPS 2023 datasets track.
+- UniTraj (Feng et al., ECCV 2024): the cross-dataset protocol and metrics the paper follows.
+- `../shared/scenarionet-format.md`: every variant this reader was checked against.
+- The paper's Section IV-A/IV-D: nuScenes, nuPlan (Pittsburgh) and WOMD, trained on one and tested on another.
+""")
+
+
+def build():
+    """The notebook's cells in order."""
+    return new_notebook([
+        TITLE, IMPORTS, PARAMETERS, SETUP,
+        CONVERT_MD, VARIANTS_MD,
+        FIND_MD, FIND, FIND_CHECK, COUNTS_MD, COUNTS, CANON_MD, CANON, CANON_CHECK,
+        DATA_MD, DATA, DATA_CHECK, SCENE_MD, SCENE,
+        BASE_MD, BASE, BASE_CHECK, BASE_END_MD, MODEL_MD, MODEL, MODEL_CHECK, MODEL_END_MD,
+        EX_MD, *EX1, *EX2,
+        SUMMARY,
+    ])
+
+
+if __name__ == "__main__":
+    print(f"wrote {save(build(), notebooks_dir() / '10_your_own_data.ipynb')}")
