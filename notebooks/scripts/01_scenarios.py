@@ -36,7 +36,8 @@ course is trained on.
 $\mathcal{D}_H$, map $M$), Eq. (1) (bicycle model), Section IV-A (datasets converted with ScenarioNet) of
 `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 10 s on 2 CPU cores (measured: `notebooks/manifest.json`).
+**Run time**: about 18 s on 2 CPU cores, measured on a busy shared machine (about 8 s of CPU time; see
+`notebooks/manifest.json`).
 """)
 
 IMPORTS = code(r"""
