@@ -25,6 +25,7 @@ All numbers are wall-clock on whatever machine runs it; they are printed, never 
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import statistics
 import time
@@ -65,6 +66,18 @@ def time_calls(fns: list, repeats: int, warmup: int) -> list[dict[str, float]]:
 def time_call(fn, repeats: int, warmup: int) -> dict[str, float]:
     """Call ``fn`` ``warmup`` times untimed, then ``repeats`` times; return median / min / p90 in ms."""
     return time_calls([fn], repeats, warmup)[0]
+
+
+def _load_warning() -> float | None:
+    """Print the 1-minute load average next to the core count (timings are only meaningful when quiet)."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # not available on this platform
+        return None
+    cores = os.cpu_count() or 1
+    note = "  - busy: other processes share the cores, numbers inflated" if load > cores else ""
+    print(f"load average (1 min) {load:.2f} on {cores} cores{note}")
+    return load
 
 
 def _with_method(model: PCM, method: str, step: float | None = None) -> PCM:
@@ -156,6 +169,7 @@ def run(args) -> dict:
     presets = {"lite": lite(), "paper": paper()}
     print(f"latency at batch 1 on CPU: torch {torch.__version__}, {threads} thread(s), "
           f"{platform.processor() or platform.machine()}; {warmup} warm-up + {repeats} timed calls, median")
+    load0 = _load_warning()
 
     models = _bench_models(presets, repeats, warmup)
     print(f"\n{'model':<22}{'params':>12}  {'solver':<31}{'NFE':>5}{'median ms':>11}{'min ms':>8}"
@@ -182,5 +196,6 @@ def run(args) -> dict:
     for size, r in loop.items():
         print(f"{size:<22}  {r['solver']:<31}{r['batched_ms']:>11.2f}{r['loop_ms']:>9.2f}"
               f"{r['speedup']:>9.2f}x" + ("" if r["same_result"] else "  (results differ!)"))
+    load1 = _load_warning()
     return {"threads": threads, "repeats": repeats, "models": models, "solvers": solvers,
-            "batched_vs_loop": loop}
+            "batched_vs_loop": loop, "load_avg_1min": [load0, load1]}
