@@ -54,9 +54,14 @@ def _linspace(a: float, b: float, n: int) -> np.ndarray:
     return y
 
 
-def resample(pts: np.ndarray, step: float, s0: float = 0.0, s1: float | None = None) -> np.ndarray:
-    """Resample the piece ``[s0, s1]`` of a polyline at (almost) uniform spacing ``<= step``."""
-    s = arclength(pts)
+def resample(
+    pts: np.ndarray, step: float, s0: float = 0.0, s1: float | None = None, arc: np.ndarray | None = None
+) -> np.ndarray:
+    """Resample the piece ``[s0, s1]`` of a polyline at (almost) uniform spacing ``<= step``.
+
+    ``arc`` is ``arclength(pts)`` when the caller has it already.
+    """
+    s = arclength(pts) if arc is None else arc
     s1 = s[-1] if s1 is None else s1
     n = max(2, int(np.ceil((s1 - s0) / step - 1e-9)) + 1)
     q = _linspace(s0, s1, n)
@@ -90,7 +95,7 @@ _BASIS: dict[int, np.ndarray] = {}
 def bezier(p0, t0, p1, t1, step: float = 1.0) -> np.ndarray:
     """Cubic Bezier from ``p0`` (direction ``t0``) to ``p1`` (direction ``t1``), points ~``step`` apart."""
     chord = float(np.hypot(p1[0] - p0[0], p1[1] - p0[1]))
-    cosang = float(np.clip(t0[0] * t1[0] + t0[1] * t1[1], -1.0, 1.0))
+    cosang = float(min(max(t0[0] * t1[0] + t0[1] * t1[1], -1.0), 1.0))  # np.clip to [-1, 1]
     turn = float(np.arccos(cosang))
     k = chord * (1.0 / 3.0 + 0.06 * np.sin(min(turn, np.pi / 2)))
     n = max(3, int(np.ceil(chord * (1.0 + 0.12 * turn) / step)) + 1)  # arc ~ chord * (1 + 0.11 turn)
@@ -315,8 +320,9 @@ def _t_streets(city, rng, parents, half, n, prio, side=0, spacing=None) -> list[
             while a < L - 1:
                 cand.append(int(a))
                 a += rng.uniform(*spacing)
+        tp = tangents(parent.pts)
         for c in cand[: (n if spacing is None else None)]:
-            t = tangents(parent.pts)[c]
+            t = tp[c]
             sgn = side or rng.choice([-1, 1])
             ang = np.arctan2(t[1], t[0]) + sgn * np.pi / 2 + _skew(city, rng)
             d = np.array([np.cos(ang), np.sin(ang)])
@@ -614,7 +620,7 @@ def _crosswalk(edge: dict, end: int, streets, w: float, jid: int) -> dict:
     if end == 1:
         hr, hl = hl, hr
     s = arclength(pts)
-    p = resample(pts, 1.0, 0.5, min(0.5 + CROSSWALK_W, s[-1]))
+    p = resample(pts, 1.0, 0.5, min(0.5 + CROSSWALK_W, s[-1]), arc=s)
     t = tangents(p)
     n = np.stack([-t[:, 1], t[:, 0]], axis=1)
     a, b = p[0], p[-1]
@@ -720,10 +726,9 @@ def _lines_and_clutter(city, rng, streets, edges, junctions, w, map_half):
                 feats.append(("ROAD_LINE_SOLID_SINGLE_WHITE", "polyline", inner, {}))
                 if city.stall_spacing > 0:
                     outer = pts + nrm * (side * (x + PARK_W))
-                    for k in range(2, len(pts) - 2, int(round(city.stall_spacing))):
-                        feats.append(
-                            ("ROAD_LINE_SOLID_SINGLE_WHITE", "polyline", np.stack([inner[k], outer[k]]), {})
-                        )
+                    ks = np.arange(2, len(pts) - 2, int(round(city.stall_spacing)))
+                    ticks = np.stack([inner[ks], outer[ks]], axis=1)  # (n_ticks, 2, 2)
+                    feats.extend(("ROAD_LINE_SOLID_SINGLE_WHITE", "polyline", tick, {}) for tick in ticks)
                 x += PARK_W
             curb = pts + nrm * (side * x)
             feats.append(("ROAD_EDGE_BOUNDARY", "polyline", curb, {}))

@@ -45,7 +45,9 @@ class _Frame:
 def _smooth_noise(rng, shape, sigma, window=10):
     """Temporally correlated noise (moving average of white noise), std ``sigma``, along the last axis."""
     w = rng.normal(0.0, sigma * np.sqrt(window), shape[:-1] + (shape[-1] + window - 1,))
-    c = np.cumsum(np.pad(w, [(0, 0)] * (len(shape) - 1) + [(1, 0)]), axis=-1)
+    c = np.zeros(shape[:-1] + (shape[-1] + window,))  # w with one leading 0 on the last axis, summed up
+    c[..., 1:] = w
+    np.cumsum(c, axis=-1, out=c)
     return (c[..., window:] - c[..., :-window]) / window
 
 
@@ -121,20 +123,26 @@ def write_scenario(
     base = int(rng.integers(100, 5000))
     tracks: dict[str, dict] = {}
     ids: dict[int, str] = {}
+    # the written states of all kept tracks at once (zeros where invalid); track r gets row r of each
+    vk = valid[keep]  # (K, T)
+    lwh = np.array([sizes[i] for i in keep], dtype=float).reshape(len(keep), 3)  # (K, 3)
+    z = np.where(vk, (fr.z + lwh[:, 2] / 2)[:, None], 0.0)
+    all_p3 = np.concatenate([np.where(vk[..., None], gpos[keep], 0.0), z[..., None]], axis=2)  # (K, T, 3)
+    all_p3 = all_p3.astype(np.float32)
+    all_head = np.where(vk, ghead[keep], 0.0).astype(np.float32)
+    all_vel = np.where(vk[..., None], gvel[keep], 0.0).astype(np.float32)
+    all_lwh = [np.where(vk, lwh[:, c : c + 1], 0.0).astype(np.float32) for c in range(3)]  # 3 x (K, T)
     for r, i in enumerate(keep):
         tid = str(base + r)
         ids[i] = tid
-        vm = valid[i]
-        z = np.where(vm, fr.z + sizes[i][2] / 2, 0.0)
-        p3 = np.concatenate([np.where(vm[:, None], gpos[i], 0.0), z[:, None]], axis=1).astype(np.float32)
         state = {
-            "position": p3,
-            "heading": np.where(vm, ghead[i], 0.0).astype(np.float32),
-            "velocity": np.where(vm[:, None], gvel[i], 0.0).astype(np.float32),
-            "valid": vm.copy(),
-            "length": np.where(vm, sizes[i][0], 0.0).astype(np.float32),
-            "width": np.where(vm, sizes[i][1], 0.0).astype(np.float32),
-            "height": np.where(vm, sizes[i][2], 0.0).astype(np.float32),
+            "position": all_p3[r],
+            "heading": all_head[r],
+            "velocity": all_vel[r],
+            "valid": vk[r],
+            "length": all_lwh[0][r],
+            "width": all_lwh[1][r],
+            "height": all_lwh[2][r],
         }
         tracks[tid] = {
             "type": kinds[i],
@@ -213,7 +221,8 @@ def _object_summary(track: dict, tid: str) -> dict:
     st = track["state"]
     vm = st["valid"]
     p = st["position"][vm, :2].astype(float)
-    dist = float(np.hypot(*np.diff(p, axis=0).T).sum()) if len(p) > 1 else 0.0
+    dp = p[1:] - p[:-1]  # np.diff
+    dist = float(np.hypot(dp[:, 0], dp[:, 1]).sum()) if len(p) > 1 else 0.0
     first = int(np.argmax(vm))
     run = np.flatnonzero(~vm[first:])
     return {
@@ -226,6 +235,17 @@ def _object_summary(track: dict, tid: str) -> dict:
     }
 
 
+_EVERY_SECOND: dict[int, np.ndarray] = {}
+
+
+def _every_second(p: np.ndarray) -> np.ndarray:
+    """``np.vstack([p[:-1:2], p[-1:]])``: every second point and the last one (a new array)."""
+    idx = _EVERY_SECOND.get(len(p))
+    if idx is None:
+        idx = _EVERY_SECOND[len(p)] = np.r_[np.arange(0, len(p) - 1, 2), len(p) - 1]
+    return p[idx]
+
+
 def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
     """Lanes (with entry/exit ids), lines, edges, bike lanes, crosswalks, driveways, stop signs."""
     feats: dict[str, dict] = {}
@@ -233,11 +253,15 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
     nid = 100
     lane_ids: dict[int, int] = {}
     lane_pts: dict[int, np.ndarray] = {}
+    arcs = net.lane_arcs()
     for li, ln in enumerate(net.lanes):
         p = _clip_square(ln.pts, map_half)
         if p is None:
             continue
-        p = resample(p, LANE_STEP) if ln.kind == "road" else np.vstack([p[:-1:2], p[-1:]])
+        if ln.kind == "road":  # a lane wholly inside keeps its points, whose arc lengths the net has
+            p = resample(p, LANE_STEP, arc=arcs[li] if p is ln.pts else None)
+        else:
+            p = _every_second(p)
         lane_ids[li], lane_pts[li] = nid, p
         nid += 1
     for li, fid in lane_ids.items():
@@ -260,7 +284,7 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
         pending.append((feats[str(fid)], "polyline", p))
     for ftype, key, pts, extra in net.features:
         if key == "polygon":
-            if not np.all(np.abs(pts) <= map_half):
+            if not np.abs(pts).max() <= map_half:
                 continue
             p = pts
         else:
@@ -268,7 +292,7 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
             if p is None:
                 continue
             if len(p) > 3:  # 1 m input -> every second point (keep the last)
-                p = np.vstack([p[:-1:2], p[-1:]])
+                p = _every_second(p)
         f = {"type": ftype, key: None}
         pending.append((f, key, p))
         if "width" in extra:
