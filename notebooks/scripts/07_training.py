@@ -263,8 +263,10 @@ assert log["l_do"] >= 0 and "traj_do" in out, "training mode must run the interv
 
 STEP_SAYS = md(r"""
 The GMM terms are in the thousands because the regression NLL is **summed** over the 60 future steps (as in
-UniTraj) and an untrained model is far off with small sigmas. $\mathcal{L}_{do}$ starts near 0: before
-training, the decoder barely reads the map, so replacing half of the map channels hardly moves the prediction.
+UniTraj) and an untrained model is metres off with sigmas of about a metre. $\mathcal{L}_{do}$ is exactly 0 at
+the start: the decoder predicts an offset on top of the ODE rollout, and that offset's weights start at zero
+(`pcm_lite.decoder`), so both branches predict the physics rollout itself. It becomes positive as soon as the
+decoder starts reading the map.
 
 **Backward, clip, step.** `clip_grad_norm_` returns the norm *before* clipping; the schedule's learning rate
 is the one `optimizer.step()` uses, then `scheduler.step()` moves it along.
@@ -289,7 +291,7 @@ with torch.no_grad():
     loss_after, _ = pcm_loss(model(batch), batch, cfg.model.lambda_do)
 print(f"gradient norm {float(grad_norm):.1f} -> clipped to {cfg.train.grad_clip}; lr used {lr_used:.2e}, "
       f"next {scheduler.get_last_lr()[0]:.2e}; largest weight change {moved:.2e}")
-print(f"loss on the same batch: {float(loss):.1f} before, {float(loss_after):.1f} after one step")
+print(f"loss on the same batch: {float(loss.detach()):.1f} before, {float(loss_after):.1f} after one step")
 """)
 
 STEP_UPDATE_CHECK = code(r"""
@@ -302,9 +304,11 @@ check_close("first learning rate = max_lr / 25 (OneCycleLR's div_factor)", lr_us
 SCHED_MD = md(r"""
 **The OneCycle schedule.** OneCycleLR starts at $\eta_{max}/25$, rises along half a cosine to $\eta_{max}$
 over the first 30 % of the steps, then falls along another half cosine to $\eta_{max}/(25\cdot 10^4)$ at the
-last step. One optimiser step at $4\cdot10^{-5}$ therefore moves the weights only a little (AdamW's first step
-is about $\eta$ per weight); the big changes come at the peak. `train()` lays one cycle over the whole run
-(`epochs x steps per epoch`, or `max_steps` when smaller).
+last step. The first step therefore moves each weight by only about $\eta_{max}/25$ (AdamW's first step is
+about $\eta$ per weight, whatever the gradient's size); the big changes come at the peak. `train()` lays one
+cycle over the whole run (`epochs x steps per epoch`, or `max_steps` when smaller). Our classroom run peaks at
+$3\cdot10^{-3}$, three times the lite preset's $10^{-3}$: a cycle of 15 steps needs a higher peak to get
+anywhere (with $10^{-3}$ the validation error after 15 steps was clearly higher in our trials).
 """)
 
 SCHED_PLOT = code(r"""
@@ -357,12 +361,13 @@ print(f"best epoch {best['epoch']}: validation minADE6 {best['val_minADE6']:.2f}
 """)
 
 TRAIN_SAYS = md(r"""
-**What you should see** (default parameters, 3 epochs, 15 steps, a few seconds per epoch): the progress bar
-shows the loss, the learning rate and samples per second; after each epoch one line with the training loss and
-the validation metrics. In our run the training loss fell from about 2500 (epoch 1) to about 240 (epoch 3) and
-the validation brier-minFDE from about 8.4 to about 6.2, minFDE6 from about 7.7 m to about 5.5 m. That is a
-model trained for seconds on 60 samples: it has learned the scale of the motion, not the roads. Constant
-velocity does better than that (notebook 08), and `FULL = True` or `pcm-lite reproduce` trains longer.
+**What you should see** (default parameters: 3 epochs of 5 steps, a few seconds per epoch): the progress bar
+shows the loss, the learning rate and the samples per second; after each epoch one line with the training loss
+and the validation metrics. In our run the mean training loss fell from 2306 (epoch 1) to 380 and 227, the
+validation brier-minFDE from 7.13 to 4.27 (epoch 2) and back up to 4.55 (epoch 3), minFDE6 from 6.4 m to 3.6 m
+and 3.9 m; `best.pt` is therefore epoch 2. With 33 validation samples from two scenes such a wiggle is noise.
+This is a model trained for seconds on 72 samples: it has learned the scale of the motion, not the roads;
+notebook 08 compares it with constant velocity. `FULL = True` or `pcm-lite reproduce` train longer.
 """)
 
 CURVES = code(r"""
@@ -467,15 +472,17 @@ RESUME_MD = md(r"""
 **Resuming.** `train(..., resume="last.pt")` restores the weights, the optimiser (AdamW's moment estimates),
 the scheduler position and the random generators, then carries on with the next epoch. Because the data order
 and the noise of every epoch depend only on `(seed, epoch)`, an interrupted and resumed run ends with **the
-same weights** as an uninterrupted one. We prove it on a tiny run (the first 8 training samples, batch 4, two
-epochs): once straight through, once stopped after epoch 1 (`stop_after_epoch=1`, as if the laptop had been
-closed) and resumed.
+same weights** as an uninterrupted one. We prove it on a tiny run -- a small PCM (width 16, Euler steps, so
+that it takes a second) on the first 8 training samples, batch 4, two epochs: once straight through, once
+stopped after epoch 1 (`stop_after_epoch=1`, as if the laptop had been closed) and resumed.
 """)
 
 RESUME = code(r"""
 tiny_set = Subset(train_set, train_idx[:8])
-cfg_tiny = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=2, batch_size=4,
-                                                              val_fraction=0.0))
+small_model = ModelConfig(d=16, num_heads=2, num_latents=4, enc_self_layers=1, dec_layers=1, ode_hidden=16,
+                          ode_layers=2, ode_method="euler")  # a small PCM, intervention included
+cfg_tiny = dataclasses.replace(cfg, model=small_model, train=dataclasses.replace(
+    cfg.train, epochs=2, batch_size=4, val_fraction=0.0))
 straight = train(cfg_tiny, tiny_set, out_dir=RUN_DIR / "straight", threads=THREADS, progress=False)
 cut = train(cfg_tiny, tiny_set, out_dir=RUN_DIR / "resumed", threads=THREADS, progress=False,
             stop_after_epoch=1)
@@ -562,7 +569,7 @@ ref_norm = torch.nn.utils.clip_grad_norm_(ref.parameters(), 5.0)
 opt_ref.step()
 sch_ref.step()
 check_close("loss (Eq. 7 before the update; call the model once, in training mode)", got["loss"],
-            float(ref_loss))
+            float(ref_loss.detach()))
 check_close("grad_norm (the norm before clipping)", got["grad_norm"], float(ref_norm), rtol=1e-4)
 check_close("lr (the rate this step used)", got["lr"], 1e-3)
 for (name, p), q in zip(mine.named_parameters(), ref.parameters()):
