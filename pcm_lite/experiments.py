@@ -1,5 +1,5 @@
-"""The paper's experiments at laptop scale: zero-shot protocol, ablations, sensitivities, latency,
-``reproduce``.
+"""The paper's experiments at laptop scale: plans, data, shared training runs, the zero-shot protocol and
+its statistics (the orchestration of ``pcm-lite reproduce`` is :mod:`pcm_lite.reproduction`).
 
 Introduced in ``notebooks/08_zero_shot_eval.ipynb`` (the zero-shot table) and
 ``notebooks/09_ablations.ipynb``.
@@ -24,9 +24,7 @@ import dataclasses
 import hashlib
 import json
 import math
-import platform
 import shutil
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -35,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from pcm_lite.config import Config, ModelConfig, get_config
-from pcm_lite.evaluate import METRIC_LABELS, METRICS, csv_table, fmt, markdown_table
+from pcm_lite.evaluate import METRIC_LABELS, METRICS, csv_table, markdown_table
 
 #: table row name -> model variant (:data:`pcm_lite.model.MODEL_VARIANTS`) for learned methods
 LEARNED: dict[str, str] = {"PCM-lite": "pcm", "Wayformer-lite": "wayformer"}
@@ -489,7 +487,8 @@ def write_table(
 # ----------------------------------------------------------------------------------------------------------
 # the experiments
 # ----------------------------------------------------------------------------------------------------------
-def _per_seed(reg: RunRegistry, keys: dict[int, str]) -> dict[int, dict[str, dict]]:
+def per_seed_results(reg: RunRegistry, keys: dict[int, str]) -> dict[int, dict[str, dict]]:
+    """``{seed: {city: metrics}}`` of finished runs, from ``{seed: run key}``."""
     return {seed: reg.get(k)["cities"] for seed, k in keys.items()}
 
 
@@ -510,213 +509,12 @@ def sweep_rows(reg: RunRegistry, param: str, values: Sequence[float], keys: dict
     """Rows ``{param: value, metric: (mean, std)}`` (unseen-city mean over seeds) of a k or lambda sweep."""
     rows = []
     for v in values:
-        s = summarize_method(_per_seed(reg, keys[v]), source)
+        s = summarize_method(per_seed_results(reg, keys[v]), source)
         rows.append({param: v, **s["unseen"], "in_domain_minFDE6": s["in_domain"]["minFDE6"]})
     return rows
 
 
-def reproduce(
-    plan: Plan,
-    out_dir: str | Path | None = None,
-    jobs: int = 1,
-    progress: bool = True,
-    figures_dir: str | Path | None = None,
-    skip: Sequence[str] = (),
-) -> dict:
-    """Run every experiment of the plan and write tables, figures and ``SUMMARY.md`` to ``out_dir``.
-
-    ``skip`` may name ``ablation``, ``k``, ``lambda``, ``latency``, ``figures``. Returns a dict of the
-    headline numbers, the wall times and the written files. Introduced in ``notebooks/09_ablations.ipynb``.
-    """
-    from pcm_lite import paths
-
-    t_start = time.perf_counter()
-    out_dir = Path(out_dir) if out_dir is not None else paths.results_dir()
-    fig_dir = Path(figures_dir) if figures_dir is not None else out_dir / "figures"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    from pcm_lite.utils import set_threads
-
-    # with parallel single-threaded runs, the main process (evaluation, latency) uses one thread as well:
-    # two intra-op threads on a busy 2-core machine can be 5x slower than one (oversubscription)
-    set_threads(plan.threads if plan.threads is not None else (1 if jobs > 1 else None))
-    walls: dict[str, float] = {}
-
-    t = time.perf_counter()
-    data = prepare_data(plan, out_dir / "_data" if plan.name == "tiny" else None)
-    source = plan.source or next(iter(data))
-    if source not in data:
-        raise ValueError(f"source city {source!r} has no data; cities: {sorted(data)}")
-    walls["data"] = time.perf_counter() - t
-    counts = _warm_cache(plan, data)  # featurise once in this process (workers then read the cache)
-    walls["features"] = time.perf_counter() - t - walls["data"]
-
-    reg = RunRegistry(plan, data, source, out_dir, jobs=jobs, progress=progress)
-    zs_keys = {name: {s: reg.request(v, s) for s in plan.seeds} for name, v in LEARNED.items()}
-    abl_keys = (
-        {}
-        if "ablation" in skip
-        else {v: {s: reg.request(v, s) for s in plan.ablation_seeds} for _, _, v in ABLATION_ROWS}
-    )
-    k_keys = (
-        {}
-        if "k" in skip
-        else {k: {s: reg.request("pcm", s, k=k) for s in plan.sweep_seeds} for k in plan.k_values}
-    )
-    lam_keys = (
-        {}
-        if "lambda" in skip
-        else {
-            lam: {s: reg.request("pcm", s, lambda_do=lam) for s in plan.sweep_seeds}
-            for lam in plan.lambda_values
-        }
-    )
-    n_requests = sum(len(v) for d in (zs_keys, abl_keys, k_keys, lam_keys) for v in d.values())
-    if progress:
-        for city, c in counts.items():
-            print(f"  {city}: {_count_text(c)}", flush=True)
-        print(
-            f"reproduce [{plan.label()}]: source {source}, {len(data)} cities, {len(reg.specs)} distinct "
-            f"training runs for {n_requests} table cells (shared where the config is identical)",
-            flush=True,
-        )
-    t = time.perf_counter()
-    reg.run_all()
-    walls["training+evaluation"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    results = {name: _per_seed(reg, keys) for name, keys in zs_keys.items()}
-    results.update(baseline_results(plan, data, plan.seeds))
-    walls["baselines"] = time.perf_counter() - t
-    written: dict[str, dict] = {}
-    unseen = [c for c in data if c != source]
-    quick_note = (
-        ""
-        if plan.name == "full"
-        else (
-            f"**{plan.name.upper()} RUN** ({plan.label()}): smaller than the full reproduction; "
-            "numbers are indicative only."
-        )
-    )
-    tabs = zero_shot_tables(results, source)
-    written["zero_shot"] = write_table(
-        tabs["main"],
-        [("method", "Method"), *METRIC_COLUMNS, ("seeds", "seeds")],
-        out_dir,
-        "zero_shot",
-        f"Zero-shot: trained on {source}, evaluated on the unseen cities ({', '.join(unseen)}) -- mean ± std "
-        f"over seeds {plan.seeds} of the unseen-city average",
-        quick_note,
-    )
-    city_cols = [("method", "Method")] + [(c, f"{c}{' (in-domain)' if c == source else ''}") for c in data]
-    written["zero_shot_cities"] = write_table(
-        tabs["cities"],
-        city_cols,
-        out_dir,
-        "zero_shot_cities",
-        f"minFDE6 per test city (trained on {source})",
-        quick_note,
-    )
-    written["domain_gap"] = write_table(
-        tabs["gap"],
-        [
-            ("method", "Method"),
-            ("in_domain", f"minFDE6 in-domain ({source})"),
-            ("unseen", "minFDE6 unseen (mean)"),
-            ("gap", "unseen / in-domain - 1"),
-        ],
-        out_dir,
-        "domain_gap",
-        "Domain gap: in-domain vs unseen minFDE6",
-        quick_note,
-    )
-    headline = _headline(tabs["summary"])
-
-    from pcm_lite import viz_results
-
-    viz_results.plot_city_bars(tabs["summary"], source, fig_dir / "zero_shot_cities.png")
-    viz_results.plot_loss_curves(
-        {name: reg.get(keys[min(keys)])["history"] for name, keys in zs_keys.items()},
-        fig_dir / "loss_curves.png",
-    )
-
-    if abl_keys:
-        rows = []
-        for dis, ode, v in ABLATION_ROWS:
-            s = summarize_method(_per_seed(reg, abl_keys[v]), source)
-            rows.append({"a": "✓" if dis else "×", "b": "✓" if ode else "×", "variant": v, **s["unseen"]})
-        written["ablation"] = write_table(
-            rows,
-            [
-                ("a", "(a) disentangled encoder"),
-                ("b", "(b) CausalODE decoder"),
-                ("variant", "variant"),
-                *METRIC_COLUMNS,
-            ],
-            out_dir,
-            "ablation",
-            f"Ablation (Table III): trained on {source}, unseen-city mean over seeds {plan.ablation_seeds}",
-            quick_note,
-        )
-        viz_results.plot_ablation(rows, fig_dir / "ablation.png")
-    if k_keys:
-        rows = sweep_rows(reg, "k", plan.k_values, k_keys, source)
-        written["k_sensitivity"] = write_table(
-            rows,
-            [("k", "k"), *METRIC_COLUMNS],
-            out_dir,
-            "k_sensitivity",
-            f"Domain-invariant fraction k (Table IV): unseen-city mean, seeds {plan.sweep_seeds}",
-            quick_note,
-        )
-        viz_results.plot_sweep(rows, "k", fig_dir / "k_sensitivity.png")
-    if lam_keys:
-        rows = sweep_rows(reg, "lambda", plan.lambda_values, lam_keys, source)
-        written["lambda_sensitivity"] = write_table(
-            rows,
-            [("lambda", "λ"), *METRIC_COLUMNS],
-            out_dir,
-            "lambda_sensitivity",
-            f"Weight λ of L_do (Fig. 4): unseen-city mean, seeds {plan.sweep_seeds}",
-            quick_note,
-        )
-        viz_results.plot_sweep(rows, "lambda", fig_dir / "lambda_sensitivity.png")
-    walls["tables"] = time.perf_counter() - t - walls["baselines"]
-
-    if "latency" not in skip:
-        t = time.perf_counter()
-        written["latency"] = latency_table(plan, out_dir, fig_dir)
-        walls["latency"] = time.perf_counter() - t
-
-    if "figures" not in skip:
-        t = time.perf_counter()
-        ckpts = {
-            "PCM-lite": Path(reg.get(zs_keys["PCM-lite"][min(plan.seeds)])["run_dir"]) / "best.pt",
-            "Wayformer-lite": Path(reg.get(zs_keys["Wayformer-lite"][min(plan.seeds)])["run_dir"])
-            / "best.pt",
-        }
-        qualitative_figure(
-            ckpts,
-            {c: data[c]["test"] for c in unseen},
-            fig_dir / "qualitative.png",
-            n_scenes=plan.figure_scenes,
-        )
-        walls["qualitative figure"] = time.perf_counter() - t
-
-    walls["total"] = time.perf_counter() - t_start
-    summary = write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir, counts)
-    return {
-        "headline": headline,
-        "walls": walls,
-        "files": {k: v["markdown"] for k, v in written.items()},
-        "summary": summary,
-        "source": source,
-        "runs": len(reg.specs),
-        "tables": tabs,
-    }
-
-
-def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[str, dict]]:
+def warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[str, dict]]:
     """Featurise every folder once (workers then read the cache); return sample / scenario counts."""
     from pcm_lite.dataset import ScenarioDataset
 
@@ -734,12 +532,13 @@ def _warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[
     return counts
 
 
-def _count_text(c: dict) -> str:
+def count_text(c: dict) -> str:
+    """``'train 1031 samples from 100 scenarios, test ...'`` from :func:`warm_cache`'s counts of one city."""
     return ", ".join(f"{split} {v['samples']} samples from {v['scenarios']} scenarios"
                      for split, v in c.items())
 
 
-def _headline(summary: dict) -> dict:
+def headline_numbers(summary: dict) -> dict:
     """The bar of issue 4: PCM's unseen minFDE6 relative to Wayformer-lite's and constant velocity's."""
     get = lambda name: summary.get(name, {}).get("unseen", {}).get("minFDE6", (float("nan"),))[0]
     pcm, wf, cv = get("PCM-lite"), get("Wayformer-lite"), get("Constant velocity")
@@ -752,75 +551,6 @@ def _headline(summary: dict) -> dict:
         "bar_wayformer_met": relative_margin(pcm, wf) >= 0.10,
         "bar_cv_met": relative_margin(pcm, cv) >= 0.30,
     }
-
-
-def latency_table(plan: Plan, out_dir: Path, fig_dir: Path) -> dict:
-    """Table V (markdown + CSV) and its figure; needs no trained model. Returns :func:`write_table`'s dict."""
-    from pcm_lite import viz_results
-
-    rows = latency_rows(plan)
-    cols = [("method", "Method"), ("ms", "median (ms, batch 1)"), ("p90", "p90 (ms)"),
-            ("params", "parameters")]
-    out = write_table(
-        rows, cols, Path(out_dir), "latency",
-        f"Inference latency (Table V), batch 1, CPU {platform.processor() or platform.machine()}, "
-        f"{_threads()} torch thread(s)",
-        "Median of repeated forward passes of the original branch in eval mode (pcm_lite.bench.latency).",
-    )
-    viz_results.plot_latency(rows, Path(fig_dir) / "latency.png")
-    return out
-
-
-def _threads() -> int:
-    import torch
-
-    return torch.get_num_threads()
-
-
-def latency_rows(plan: Plan) -> list[dict]:
-    """Table V rows: median batch-1 latency (ms, p90 next to it) and parameters of every model, at the plan's
-    sizes, plus PCM / Wayformer-lite at the paper's sizes, and the physics baselines.
-
-    Uses :func:`pcm_lite.bench.latency.time_call` on a batch of one from :func:`pcm_lite.testing.random_batch`
-    (latency does not depend on the weights for fixed-step solvers; dopri5's NFE does). The w/o-disentangle
-    variant costs the same as PCM at inference: the intervened branch only runs while training.
-    """
-    import torch
-
-    from pcm_lite.bench.latency import time_call
-    from pcm_lite.evaluate import make_baseline
-    from pcm_lite.model import build_model, count_parameters
-    from pcm_lite.testing import random_batch
-
-    cfg = plan.base_config()
-    paper = get_config("paper")
-    cases = [
-        ("PCM-lite", "pcm", cfg),
-        ("Wayformer-lite", "wayformer", cfg),
-        ("PCM w/o ODE", "pcm_no_ode", cfg),
-        ("PCM w/o disentangle", "pcm_no_dis", cfg),
-    ]
-    if plan.latency_paper:
-        cases += [("PCM (paper sizes, dopri5)", "pcm", paper),
-                  ("Wayformer (paper sizes)", "wayformer", paper)]
-    rows = []
-    for name, variant, c in cases:
-        torch.manual_seed(0)
-        model = build_model(variant, c).eval()
-        batch = random_batch(c.features, 1, torch.Generator().manual_seed(0))
-        reps = plan.latency_repeats if c is cfg else max(2, plan.latency_repeats // 4)
-        with torch.inference_mode():
-            st = time_call(lambda m=model, b=batch: m(b), reps, 2)
-        rows.append(
-            {"method": name, "ms": st["median_ms"], "p90": st["p90_ms"], "params": count_parameters(model)}
-        )
-    batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
-    for name, b in PHYSICS.items():
-        base = make_baseline(b)
-        with torch.inference_mode():
-            st = time_call(lambda m=base, x=batch: m(x), plan.latency_repeats, 2)
-        rows.append({"method": name, "ms": st["median_ms"], "p90": st["p90_ms"], "params": 0})
-    return rows
 
 
 def qualitative_figure(
@@ -873,71 +603,11 @@ def qualitative_figure(
     return viz_results.plot_predictions(batch, preds, path)
 
 
-def write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir, counts=None) -> Path:
-    """``SUMMARY.md``: the command, the plan, wall times, every table, the bar check and the figures."""
-    lines = [f"# pcm-lite reproduction ({plan.name})", ""]
-    cmd = (
-        "pcm-lite " + " ".join(sys.argv[1:])
-        if Path(sys.argv[0]).name in ("pcm-lite", "cli.py")
-        else f"pcm_lite.experiments.reproduce({plan.name}_plan())"
-    )
-    lines += [
-        f"- command: `{cmd}`",
-        f"- plan: {plan.label()}",
-        f"- source city: **{source}**; unseen cities: {', '.join(c for c in data if c != source)}",
-        f"- distinct training runs: {len(reg.specs)} "
-        f"(reused from an earlier run: {sum(1 for r in reg.records.values() if r.get('reused'))})",
-        f"- machine: {platform.platform()}, python {platform.python_version()}",
-        "- wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items()),
-    ]
-    for city, c in (counts or {}).items():
-        lines.append(f"- data {city}{' (source)' if city == source else ''}: {_count_text(c)}")
-    lines.append("")
-    if plan.name != "full":
-        lines += [
-            f"> **{plan.name.upper()} RUN** -- fewer epochs / seeds / sweep points than the full "
-            "reproduction (`pcm-lite reproduce`); the numbers below are indicative only.",
-            "",
-        ]
-    h = headline
-    lines += [
-        "## The bar (issue 4)",
-        "",
-        f"PCM-lite unseen minFDE6 {fmt(h['pcm_minFDE6'])} m vs Wayformer-lite "
-        f"{fmt(h['wayformer_minFDE6'])} m "
-        f"(margin {100 * h['margin_vs_wayformer']:.1f} %, goal ≥ 10 %: "
-        f"{'met' if h['bar_wayformer_met'] else 'NOT met'}) and constant velocity {fmt(h['cv_minFDE6'])} m "
-        f"(margin {100 * h['margin_vs_cv']:.1f} %, goal ≥ 30 %: {'met' if h['bar_cv_met'] else 'NOT met'}).",
-        "",
-    ]
-    for v in written.values():
-        note = v.get("note", "")
-        lines += [v["text"], *([note] if note and not note.startswith("**") else []), ""]
-    figs = sorted(p.name for p in fig_dir.glob("*.png"))
-    rel = _rel(fig_dir, out_dir)
-    lines += ["## Figures", ""] + [f"![{f}]({rel}/{f})" for f in figs] + [""]
-    path = out_dir / "SUMMARY.md"
-    path.write_text("\n".join(lines))
-    (out_dir / "summary.json").write_text(
-        json.dumps(
-            {
-                "plan": dataclasses.asdict(plan),
-                "source": source,
-                "headline": headline,
-                "walls": walls,
-                "runs": {
-                    k: {kk: vv for kk, vv in r.items() if kk != "history"} for k, r in reg.records.items()
-                },
-            },
-            indent=1,
-            default=str,
-        )
-    )
-    return path
+def __getattr__(name: str):
+    """``pcm_lite.experiments.reproduce`` (and the other orchestration names) live in
+    :mod:`pcm_lite.reproduction`; imported lazily here to avoid an import cycle."""
+    if name in ("reproduce", "latency_table", "latency_rows", "write_summary"):
+        from pcm_lite import reproduction
 
-
-def _rel(path: Path, start: Path) -> str:
-    try:
-        return str(Path(path).resolve().relative_to(Path(start).resolve()))
-    except ValueError:
-        return str(path)
+        return getattr(reproduction, name)
+    raise AttributeError(f"module 'pcm_lite.experiments' has no attribute {name!r}")

@@ -85,7 +85,8 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
 
     monkeypatch.setenv("PCM_LITE_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "results"
-    assert main(["reproduce", "--tiny", "--out", str(out), "--no-progress", "--threads", "1"]) == 0
+    args = ["reproduce", "--tiny", "--out", str(out), "--no-progress"]
+    assert main([*args, "--threads", "1", "--jobs", "1"]) == 0
     for name in ("zero_shot", "zero_shot_cities", "domain_gap", "ablation", "k_sensitivity",
                  "lambda_sensitivity", "latency"):
         assert (out / f"{name}.md").is_file() and (out / f"{name}.csv").is_file(), name
@@ -111,11 +112,10 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     runs = sorted(p.name for p in (out / "runs").iterdir())
     assert len(runs) == 8
     assert sum(r.startswith("pcm_") and r.endswith("_s0") and not r.startswith("pcm_no") for r in runs) == 3
-    # a second call reuses every finished run
+    # a second call reuses every finished run (through the process pool of --jobs 2)
     import json
 
-    assert main(["reproduce", "--tiny", "--out", str(out), "--no-progress", "--threads", "1",
-                 "--skip", "latency", "figures"]) == 0
+    assert main([*args, "--jobs", "2", "--skip", "latency", "figures"]) == 0
     runs_info = json.loads((out / "summary.json").read_text())["runs"]
     assert runs_info and all(r["reused"] for r in runs_info.values())
 

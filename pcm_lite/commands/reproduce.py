@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Build the plan from the options and run :func:`pcm_lite.experiments.reproduce`."""
     from pcm_lite import paths
-    from pcm_lite.experiments import full_plan, quick_plan, reproduce, tiny_plan
+    from pcm_lite.experiments import full_plan, quick_plan, tiny_plan
+    from pcm_lite.reproduction import reproduce
 
     plan = tiny_plan() if args.tiny else quick_plan() if args.quick else full_plan()
     if args.seeds:
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     if args.only:
         skip += [x for x in ("ablation", "k", "lambda", "latency") if x not in args.only]
         if args.only == ["latency"]:
-            from pcm_lite.experiments import latency_table
+            from pcm_lite.reproduction import latency_table
             from pcm_lite.utils import set_threads
 
             set_threads(args.threads)
