@@ -354,6 +354,11 @@ def train(
     total_steps = cfg.train.epochs * steps_per_epoch
     if max_steps is not None:
         total_steps = max(1, min(total_steps, int(max_steps)))
+    if ckpt is not None:  # resuming continues the stored schedule (the step cap of the original run included)
+        if max_steps is not None and total_steps != int(ckpt["total_steps"]):
+            raise ValueError(f"cannot resume from {resume}: max_steps={max_steps} gives a schedule of "
+                             f"{total_steps} steps, the checkpoint's has {int(ckpt['total_steps'])}")
+        total_steps = int(ckpt["total_steps"])
     n_epochs = math.ceil(total_steps / steps_per_epoch)
     val_batches = [val_idx[i : i + bs] for i in range(0, len(val_idx), bs)]
 

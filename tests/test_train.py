@@ -196,9 +196,15 @@ def test_same_seed_same_metrics_other_seed_differs(tmp_path):
     assert c["history"][-1]["train_loss"] != pytest.approx(a["history"][-1]["train_loss"], rel=1e-6)
 
 
-def test_max_steps_caps_the_run(tmp_path):
+def test_max_steps_caps_the_run_and_resume_keeps_the_cap(tmp_path):
     res = run_tiny(tmp_path, "cap", max_steps=4)
     assert res["steps"] == 4 and res["total_steps"] == 4 and res["completed"]
+    part = run_tiny(tmp_path, "cap2", max_steps=5, stop_after_epoch=1)
+    assert part["steps"] == 3 and not part["completed"]
+    again = run_tiny(tmp_path, "cap2", resume=tmp_path / "cap2" / "last.pt")  # no max_steps: the stored cap
+    assert again["steps"] == 5 and again["total_steps"] == 5 and again["completed"]
+    with pytest.raises(ValueError, match="schedule"):
+        run_tiny(tmp_path, "cap2", resume=tmp_path / "cap2" / "last.pt", max_steps=100)
 
 
 def test_real_pcm_checkpoint_round_trip_rebuilds_from_config(tmp_path):
