@@ -87,13 +87,19 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"pcm-lite train: {f} is not a ScenarioNet database (no dataset_summary.pkl)")
     cfg = config_from_args(args)
     out = Path(args.out) if args.out else (Path(args.resume).parent if args.resume else None)
+    model_name = args.model
+    if args.resume:  # the stored config already holds the variant's switches; keep the stored name
+        import torch
+
+        stored = torch.load(args.resume, map_location="cpu", weights_only=True)
+        model_name = stored.get("model_name", model_name)
     res = train(
         cfg,
         folders,
         val_folders=args.val,
         out_dir=out,
         resume=args.resume,
-        model_name=args.model,
+        model_name=model_name,
         max_steps=args.max_steps,
         threads=args.threads,
         progress=not args.no_progress,
