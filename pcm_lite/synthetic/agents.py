@@ -127,6 +127,23 @@ class Pedestrians:
             self._steady = bool((self.v == self.vdes).all())
         self.s = np.minimum(self.s + self.v * dt, self._s_max)
 
+    def _settled(self) -> bool:
+        """No crosser waits any more and every speed is the desired one: from now on :meth:`step` only
+        advances ``s`` by the same ``v * dt`` (capped at the end of the path)."""
+        return self._steady and not self._pending.any()
+
+    def _walk_table(self, n_rows: int, dt: float) -> np.ndarray:
+        """``(n_rows, n)`` arcs now and after each of the next ``n_rows - 1`` steps of a settled crowd.
+
+        The same numbers as stepping: ``s_{t+1} = min(s_t + v dt, s_max)`` equals ``min(u_{t+1}, s_max)`` with
+        ``u`` the running sum of the same ``v dt`` (``add.accumulate`` adds in order), since ``v dt >= 0``.
+        """
+        u = np.empty((n_rows, self.n))
+        u[0] = self.s
+        u[1:] = self.v * dt
+        np.add.accumulate(u, axis=0, out=u)
+        return np.minimum(u, self._s_max)
+
     def states(self, s: np.ndarray, v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions ``(n, T, 2)`` (with a small gait sway) and headings ``(n, T)`` for recorded arcs ``s``
         and speeds ``v`` ``(n, T)`` at times ``t`` ``(T,)``."""

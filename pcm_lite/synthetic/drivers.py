@@ -187,6 +187,9 @@ def simulate(
     probs = {"vehicle": dict(zip("LSR", city.turn_probs)), "cyclist": {"L": 0.05, "S": 0.8, "R": 0.15}}
     cdfs: dict[str, dict] = {"vehicle": {}, "cyclist": {}}  # turn distributions per lane, per agent kind
     routes: dict[tuple[int, ...], _Route] = {}  # agents that draw the same lane sequence share its geometry
+    geo_row: dict[int, int] = {}  # id(route) -> the first agent on it (cyclists: every cyclist its own)
+    geo_of = np.zeros(N, dtype=np.int64)  # agent -> row of the distinct paths below
+    geo_first: list[int] = []
     for i, sp in enumerate(specs):
         kind = "cyclist" if sp["kind"] == "cyclist" else "vehicle"
         seq = _route(
@@ -201,6 +204,11 @@ def simulate(
         M[i] = rt.M
         gate_s[i], gate_e[i], gate_c[i] = rt.gate_s, rt.gate_e, rt.gate_c
         cw_id[i], cw_s[i] = rt.cw_id, rt.cw_s
+        key = id(rt) if kind != "cyclist" else -1 - i
+        if key not in geo_row:
+            geo_row[key] = len(geo_first)
+            geo_first.append(i)
+        geo_of[i] = geo_row[key]
         if kind == "cyclist":  # ride near the right edge, or in the bike lane (then off the car lane)
             off = rt.bike_off
             tg = np.gradient(path[i], axis=0)
@@ -231,16 +239,19 @@ def simulate(
     front_off = Lw / 2 + length / 2  # rear axle -> front bumper
     rear_off = Lw / 2 - length / 2  # rear axle -> rear bumper (negative)
     sqrt_ab = np.sqrt(par["a"] * par["b"])
-    # tangents, curvature and the speed envelope (limit, curves, comfortable braking towards both)
-    tg = np.empty_like(path)
-    tg[:, 1:-1] = path[:, 2:] - path[:, :-2]
-    tg[:, 0], tg[:, -1] = path[:, 1] - path[:, 0], path[:, -1] - path[:, -2]
+    # tangents, curvature and the speed envelope (limit, curves, comfortable braking towards both);
+    # tangents and curvature once per distinct path (row-wise numbers: the same as for every agent's row)
+    path_u = path[geo_first]  # (R, P, 2)
+    tg = np.empty_like(path_u)
+    tg[:, 1:-1] = path_u[:, 2:] - path_u[:, :-2]
+    tg[:, 0], tg[:, -1] = path_u[:, 1] - path_u[:, 0], path_u[:, -1] - path_u[:, -2]
     tg /= np.maximum(np.hypot(tg[..., 0], tg[..., 1]), 1e-9)[..., None]
     psi = np.unwrap(np.arctan2(tg[..., 1], tg[..., 0]), axis=1)
     kappa = np.abs(np.gradient(psi, axis=1))
     c = np.cumsum(np.pad(kappa, ((0, 0), (3, 3)), mode="edge"), axis=1)
-    kappa = (c[:, 7:] - c[:, :-7]) / 7.0  # (N, P-1) moving average over 7 m
+    kappa = (c[:, 7:] - c[:, :-7]) / 7.0  # (R, P-1) moving average over 7 m
     kappa = np.pad(kappa, ((0, 0), (0, P - kappa.shape[1])), mode="edge")
+    tg, kappa = tg[geo_of], kappa[geo_of]  # (N, P, 2), (N, P)
     vt = np.minimum(limit, np.sqrt(par["a_lat"][:, None] / np.maximum(kappa, 1e-4)))
     bc = 0.7 * par["b"][:, None] * q[None]
     env = np.sqrt(np.maximum(np.minimum.accumulate((vt**2 + 2 * bc)[:, ::-1], axis=1)[:, ::-1] - 2 * bc, 0.0))
@@ -248,16 +259,20 @@ def simulate(
     ar = np.arange(N)
     s = np.array([sp["arc0"] for sp in specs])
     k0 = s.astype(int)
-    x, y = path[ar, k0, 0].copy(), path[ar, k0, 1].copy()
-    th = np.arctan2(tg[ar, k0, 1], tg[ar, k0, 0])
-    v = env[ar, k0] * rng.uniform(0.5, 0.9, N)
+    state = np.empty((4, N))  # rows x, y, theta, v (updated in place below)
+    x, y, th, v = state
+    xy = state[:2]
+    x[:], y[:] = path[ar, k0, 0], path[ar, k0, 1]
+    th[:] = np.arctan2(tg[ar, k0, 1], tg[ar, k0, 0])
+    v[:] = env[ar, k0] * rng.uniform(0.5, 0.9, N)
     d0 = gate_s[:, 0] - (s + front_off)  # start slow enough to stop at the first stop line
-    v = np.where(d0 < 1e8, np.minimum(v, np.sqrt(2.0 * par["b"] * np.maximum(d0 - 3.0, 0.0))), v)
+    v[:] = np.where(d0 < 1e8, np.minimum(v, np.sqrt(2.0 * par["b"] * np.maximum(d0 - 3.0, 0.0))), v)
     delta = np.zeros(N)
     acc = np.zeros(N)
     active = par["t_spawn"] <= 0.0
     committed = np.zeros(N, bool)
     stopped_at = np.full(N, np.inf)
+    stopped = np.zeros(N, bool)  # == np.isfinite(stopped_at)
     waited = np.zeros(N)
     g_prev = np.zeros(N, dtype=np.int64)
     eye = np.eye(N, dtype=bool)
@@ -282,30 +297,32 @@ def simulate(
     same_start = start_lane[:, None] == start_lane[None, :]
     # flat (row-major) copies for 1-D gathers: a[i, k] == a_flat[i * P + k]
     row = ar * P
-    path_xf = np.ascontiguousarray(path[..., 0]).ravel()
-    path_yf = np.ascontiguousarray(path[..., 1]).ravel()
-    tg_xf = np.ascontiguousarray(tg[..., 0]).ravel()
-    tg_yf = np.ascontiguousarray(tg[..., 1]).ravel()
+    path_f = np.ascontiguousarray(path.transpose(2, 0, 1)).reshape(2, N * P)  # (xy, N * P)
+    tg_f = np.ascontiguousarray(tg.transpose(2, 0, 1)).reshape(2, N * P)
     lane_atf, envf = lane_at.ravel(), env.ravel()
     Mf, row_M, row_N = M.ravel(), ar * (n_l + 1), ar * N
+    cs = np.empty((2, N))  # cos, sin of the midpoint heading
+    act_ne = active[None, :] & not_eye  # [i, j]: j is active and not i (recomputed when someone enters)
     # the recording, step-major while simulating (transposed at the end)
-    out_x, out_y = np.zeros((n_steps, N)), np.zeros((n_steps, N))
-    out_th, out_v = np.zeros((n_steps, N)), np.zeros((n_steps, N))
+    out_state = np.zeros((n_steps, 4, N))
     out_act = np.zeros((n_steps, N), bool)
     n_p = peds.n if peds is not None else 0
     ped_s, ped_v = np.zeros((n_steps, n_p)), np.zeros((n_steps, n_p))
     any_allway = bool(net.allway.any())
+    walk, t_walk = None, 0  # pedestrian arcs from t_walk on, once no pedestrian can change speed any more
     for t in range(n_steps):
         # drivers decide every CONTROL_EVERY steps; steering and acceleration are held in between
         if t % CONTROL_EVERY == 0:
+            if walk is not None:
+                peds.s = walk[t - t_walk]
             # progress along the route: project the rear axle on the path (one Newton step)
             k = _clip(s.astype(int), 0, P - 2)
             f = s - k
             ik = row + k
-            x0, y0 = path_xf.take(ik), path_yf.take(ik)
-            px = x0 + f * (path_xf.take(ik + 1) - x0)
-            py = y0 + f * (path_yf.take(ik + 1) - y0)
-            s = _clip(s + (x - px) * tg_xf.take(ik) + (y - py) * tg_yf.take(ik), 0.0, P - 2.0)
+            p0 = path_f.take(ik, axis=1)  # (2, N)
+            pxy = p0 + f * (path_f.take(ik + 1, axis=1) - p0)
+            e = (xy - pxy) * tg_f.take(ik, axis=1)
+            s = _clip(s + e[0] + e[1], 0.0, P - 2.0)
             k = s.astype(int)
             ik = row + k
             s_front = s + front_off
@@ -313,12 +330,12 @@ def simulate(
             lj = lane_atf.take(ik)
             own = np.where(lj < n_l, Mf.take(row_M + lj), 0.0)  # j's arc where its lane starts (0: off graph)
             rel = M[:, lj] + (s - own - s[:, None])  # (N, N) j's rear axle ahead of mine along my route
-            ok = (rel > 0.1) & (rel < 100.0) & (active[None, :] & not_eye)
+            ok = (rel > 0.1) & (rel < 100.0) & act_ne
             gap = np.where(ok, rel + rear_row, np.inf)
             jl = gap.argmin(axis=1)
             g_lead = gap.ravel().take(row_N + jl) - front_off
             if t == 0:  # start near the IDM equilibrium behind the leader (no braking transient)
-                v = np.minimum(v, np.maximum(g_lead - s0, 0.0) / T_h)
+                v[:] = np.minimum(v, np.maximum(g_lead - s0, 0.0) / T_h)
             v_lead = v.take(jl)
             # dormant agents enter when their entry is clear
             if not active.all():
@@ -326,11 +343,13 @@ def simulate(
                 if wake.any():
                     twin = wake[None, :] & lower & same_start
                     active |= wake & ~twin.any(axis=1)  # one entry per lane and step
+                    act_ne = active[None, :] & not_eye
             # junction right of way
             g = np.minimum((gate_e < (s + rear_off)[:, None]).sum(axis=1), G - 1)
             new_gate = g != g_prev
             if t == 0 or new_gate.any():  # the (N, N) gathers only change when someone passes a junction
                 committed[new_gate], stopped_at[new_gate], waited[new_gate] = False, np.inf, 0.0
+                stopped[new_gate] = False
                 gc = gate_c[ar, g]
                 ch = _nz(new_gate) if t else ar
                 conf[ch, :], conf[:, ch] = net.conflict[gc[ch, None], gc], net.conflict[gc[:, None], gc[ch]]
@@ -347,11 +366,10 @@ def simulate(
             live = active & has_gate
             inside = (d <= 0.0) & live
             appr = (d > 0.0) & (d < 110.0) & live
-            stopped = np.isfinite(stopped_at)
             just_stopped = appr & (d < 4.0) & (v < 0.3) & ~stopped
             if just_stopped.any():
                 stopped_at[just_stopped] = t
-                stopped = stopped | just_stopped
+                stopped |= just_stopped
             # blocked by a conflicting movement inside, or by one with priority arriving within my gap
             a_idx = _nz(appr)
             eta = d.take(a_idx) / np.maximum(v.take(a_idx), 1.0)
@@ -417,7 +435,7 @@ def simulate(
             # pure pursuit towards a point L_d ahead
             ld = _clip(0.5 * v + 3.5, 4.0, 16.0)
             ikt = row + np.minimum((s + ld).astype(int), P - 1)
-            dx, dy = path_xf.take(ikt) - x, path_yf.take(ikt) - y
+            dx, dy = path_f.take(ikt, axis=1) - xy
             alpha = np.arctan2(dy, dx) - th
             dist = np.maximum(np.hypot(dx, dy), 1.0)
             d_cmd = _clip(np.arctan2(two_Lw * np.sin(alpha), dist), neg_steer, steer)
@@ -428,18 +446,23 @@ def simulate(
             mv_acc = mv * acc
             half_mv_acc = 0.5 * mv * acc
         # record, then integrate the kinematic bicycle model
-        out_x[t], out_y[t], out_th[t], out_v[t], out_act[t] = x, y, th, v, active
-        if n_p:
-            ped_s[t], ped_v[t] = peds.s, peds.v
-            peds._step(DT, x, y, v, active)
+        out_state[t], out_act[t] = state, active
+        if n_p and walk is None:
+            if peds._settled():  # the rest of the pedestrians' walk in one go (the same numbers)
+                walk, t_walk = peds._walk_table(n_steps - t, DT), t
+                ped_s[t:], ped_v[t:] = walk, peds.v
+            else:
+                ped_s[t], ped_v[t] = peds.s, peds.v
+                peds._step(DT, x, y, v, active)
         # kinematic bicycle model, one midpoint (RK2) step per dt
         v_mid = np.maximum(v + half_mv_acc, 0.0)
         vd = v_mid * mv
         th_mid = th + 0.5 * vd * yaw_k
-        x = x + vd * np.cos(th_mid)
-        y = y + vd * np.sin(th_mid)
-        th = th + vd * yaw_k
-        v = np.maximum(v + mv_acc, 0.0)
+        np.cos(th_mid, out=cs[0])
+        np.sin(th_mid, out=cs[1])
+        xy += vd * cs  # x += vd cos(theta_mid), y += vd sin(theta_mid)
+        th += vd * yaw_k
+        np.maximum(v + mv_acc, 0.0, out=v)
     ped_xy, ped_th = (
         peds.states(np.ascontiguousarray(ped_s.T), np.ascontiguousarray(ped_v.T), np.arange(n_steps) * DT)
         if n_p
@@ -450,10 +473,10 @@ def simulate(
         return np.ascontiguousarray(a.T)
 
     return dict(
-        x=rec(out_x),
-        y=rec(out_y),
-        theta=rec(out_th),
-        v=rec(out_v),
+        x=rec(out_state[:, 0]),
+        y=rec(out_state[:, 1]),
+        theta=rec(out_state[:, 2]),
+        v=rec(out_state[:, 3]),
         active=rec(out_act),
         params=specs,
         ped_xy=ped_xy,
@@ -467,16 +490,22 @@ class _Route:
     def __init__(self, net: Network, lens: np.ndarray, seq: list[int], P: int, G: int):
         lanes, n_l = net.lanes, len(net.lanes)
         q = np.arange(P, dtype=float)
-        pts = np.vstack([lanes[seq[0]].pts] + [lanes[li].pts[1:] for li in seq[1:]])
-        starts = np.concatenate([[0.0], np.cumsum(lens[seq])[:-1]])
-        arc = arclength(pts)
-        t_last = (pts[-1] - pts[-2]) / max(np.hypot(*(pts[-1] - pts[-2])), 1e-9)
-        pts = np.vstack([pts, pts[-1] + t_last * (P + 5.0 - arc[-1])])
-        arc = np.append(arc, P + 5.0)
+        pieces = [lanes[seq[0]].pts] + [lanes[li].pts[1:] for li in seq[1:]]
+        n = sum(len(p) for p in pieces)
+        pts = np.empty((n + 1, 2))  # the joined lanes, then one point straight on beyond the route's end
+        np.concatenate(pieces, out=pts[:n])
+        starts = np.empty(len(seq))
+        starts[0] = 0.0
+        np.add.accumulate(lens[seq[:-1]], out=starts[1:])
+        arc = np.empty(n + 1)
+        arc[:n] = arclength(pts[:n])
+        t_last = (pts[n - 1] - pts[n - 2]) / max(np.hypot(*(pts[n - 1] - pts[n - 2])), 1e-9)
+        pts[n] = pts[n - 1] + t_last * (P + 5.0 - arc[n - 1])
+        arc[n] = P + 5.0
         starts = starts * arc[-2] / max(starts[-1] + lens[seq[-1]], 1e-9)  # consistent with the joined arc
         self.path = np.empty((P, 2))
         self.path[:, 0], self.path[:, 1] = np.interp(q, arc, pts[:, 0]), np.interp(q, arc, pts[:, 1])
-        k = np.searchsorted(starts, q, side="right") - 1
+        k = starts.searchsorted(q, side="right") - 1
         seq_a = np.array(seq)
         self.lane_at = np.where(q <= arc[-2], seq_a[k], n_l)
         self.spd_k = (np.array([lanes[li].speed_kmh for li in seq]) / 3.6)[k]

@@ -35,7 +35,7 @@ def arclength(pts: np.ndarray) -> np.ndarray:
     out = np.empty(len(pts))
     if len(out):
         out[0] = 0.0
-        np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=out[1:])
+        np.add.accumulate(np.hypot(d[:, 0], d[:, 1]), out=out[1:])  # np.cumsum, minus its wrapper
     return out
 
 
@@ -424,6 +424,10 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
         if ok:  # away from their crossings, two streets must not overlap (parallel or grazing streets)
             a = cand.pts[::4]
             for i, st in enumerate(streets):
+                thr = max(_half_widths(st, w)) + max(_half_widths(cand, w)) + 1.5
+                (lo_a, hi_a), (lo_b, hi_b) = cbox, boxes[i]
+                if np.any(lo_a > hi_b + (thr + 1.0)) or np.any(lo_b > hi_a + (thr + 1.0)):
+                    continue  # bounding boxes farther apart than thr: no two points can be closer
                 b = st.pts[::4]
                 d = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])  # (na, nb)
                 near = np.zeros(len(a), bool)
@@ -433,7 +437,7 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
                 for i_o, pt in overpasses:
                     if i_o == i:
                         near |= np.hypot(*(a - pt).T) < 40.0
-                if np.any(d[~near] < max(_half_widths(st, w)) + max(_half_widths(cand, w)) + 1.5):
+                if np.any(d[~near] < thr):
                     ok = False
                     break
         centres = [jn["center"] for jn in junctions] + [n[3] for n in new]
@@ -472,12 +476,19 @@ def build_network(city: CityPreset, rng: np.random.Generator, half: float, map_h
             pts = resample(st.pts, 1.0, a2, b2)
             t = tangents(pts)
             edges.append(
-                {"street": si, "pts": pts, "nrm": np.stack([-t[:, 1], t[:, 0]], 1), "ja": ja, "jb": jb}
+                {
+                    "street": si,
+                    "pts": pts,
+                    "tan": t,
+                    "nrm": np.stack([-t[:, 1], t[:, 0]], 1),
+                    "ja": ja,
+                    "jb": jb,
+                }
             )
     for ei, e in enumerate(edges):
         for end, jid in ((0, e["ja"]), (1, e["jb"])):
             if jid >= 0:
-                t = tangents(e["pts"])[0 if end == 0 else -1] * (1 if end == 0 else -1)
+                t = e["tan"][0 if end == 0 else -1] * (1 if end == 0 else -1)
                 junctions[jid]["arms"].append({"edge": ei, "end": end, "phi": float(np.arctan2(t[1], t[0]))})
     for jn in junctions:
         if len(jn["arms"]) < 3:
@@ -636,8 +647,12 @@ def _rules(lanes: list[Lane], junctions: list[dict], city: CityPreset):
     conflict = np.zeros((n + 1, n + 1), bool)
     priority = np.zeros((n + 1, n + 1), bool)
     allway = np.zeros(n + 1, bool)
+    conns: dict[int, list[int]] = {}
+    for i, ln in enumerate(lanes):
+        if ln.kind == "conn":
+            conns.setdefault(ln.start_j, []).append(i)
     for jid, jn in enumerate(junctions):
-        ids = [i for i, ln in enumerate(lanes) if ln.kind == "conn" and ln.start_j == jid]
+        ids = conns.get(jid, [])
         if not ids:
             continue
         sub = [lanes[i].pts[::3] for i in ids]
@@ -645,10 +660,13 @@ def _rules(lanes: list[Lane], junctions: list[dict], city: CityPreset):
         P = np.full((2, len(ids), m), np.nan)  # (xy, connector, point), NaN-padded
         for k, p in enumerate(sub):
             P[:, k, : len(p)] = p.T
+        # closest approach of every pair of connectors (symmetric: only pairs a < b are computed)
+        ia, ib = np.triu_indices(len(ids), 1)
         d = np.hypot(
-            P[0][:, None, :, None] - P[0][None, :, None, :], P[1][:, None, :, None] - P[1][None, :, None, :]
-        )  # (n, n, m, m)
-        mind = np.fmin.reduce(d.reshape(len(ids), len(ids), -1), axis=2)  # nanmin: fmin skips the padding
+            P[0][ia][:, :, None] - P[0][ib][:, None, :], P[1][ia][:, :, None] - P[1][ib][:, None, :]
+        )  # (n_pairs, m, m)
+        mind = np.zeros((len(ids), len(ids)))
+        mind[ia, ib] = mind[ib, ia] = np.fmin.reduce(d.reshape(len(ia), m * m), axis=1)  # nanmin
         ins = np.array([lanes[i].in_lane for i in ids])
         outs = np.array([lanes[i].out_lane for i in ids])
         cf = (ins[:, None] != ins[None]) & ((outs[:, None] == outs[None]) | (mind < 0.75 * city.lane_width))
