@@ -32,8 +32,9 @@ writes. Notebook 08 evaluates such a model in the cities it has never seen.
 **Paper**: Section IV-B (implementation details: AdamW, OneCycleLR, 100 epochs) and the objective Eq. (7) of
 Section III-E (`../shared/paper/pcm-paper.tex`).
 
-**Run time**: about 30 s on 2 CPU cores with the defaults (measured: `notebooks/manifest.json`); most of it is
-the training run of Section 4. `FULL = True` trains on the whole source split for 10 epochs (minutes).
+**Run time**: about 30 s on 2 CPU cores with the defaults, measured on a busy machine
+(`notebooks/manifest.json`); most of it is the training run of Section 4. `FULL = True` trains on the whole
+source split for 10 epochs (about a minute).
 """)
 
 IMPORTS = code(r"""
@@ -72,8 +73,8 @@ PARAMETERS = code(r"""
 SEED: int = 0  # random seed (weights, intervention noise, data order)
 FULL: bool = False  # True: the whole source train split with the lite preset's recipe (10 epochs, batch 32)
 THREADS: int = 1  # torch CPU threads; this small model is as fast on 1 and stays fast on a busy machine
-SOURCE: str = ""  # source (training) city; "" = the first city with data
-TRAIN_SCENARIOS: int = 8  # scenarios of the source train split used for training + validation (0 = all)
+SOURCE: str = ""  # source (training) city; empty: the first city with data
+TRAIN_SCENARIOS: int = 8  # scenarios of the source train split for training and validation (0: all)
 EPOCHS: int = 3  # passes over the training samples
 BATCH_SIZE: int = 16  # samples per optimiser step
 LR: float = 3e-3  # OneCycleLR peak learning rate (lite preset: 1e-3; a 15-step cycle needs a higher peak)

@@ -33,9 +33,10 @@ unseen scenes for every method in the spirit of Fig. 3.
 **Paper**: Section IV-C (metrics), IV-D (baselines), IV-E (Tables I-II), IV-G (qualitative examples, Fig. 3)
 of `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 35 s on 2 CPU cores with the defaults (measured: `notebooks/manifest.json`), mostly the
-two classroom-sized training runs. `FULL = True` trains on the whole source split for 10 epochs (minutes); the
-paper-scale version of the table, with three seeds, is `pcm-lite reproduce`.
+**Run time**: about 30 s on 2 CPU cores with the defaults, measured on a busy machine
+(`notebooks/manifest.json`), mostly the two classroom-sized training runs. `FULL = True` trains on the whole
+source split for 10 epochs (about a minute); the paper-scale version of the table, with three seeds, is
+`pcm-lite reproduce`.
 """)
 
 IMPORTS = code(r"""
@@ -69,10 +70,10 @@ from pcm_lite.utils import check_close, seed_everything, set_threads
 
 PARAMETERS = code(r"""
 SEED: int = 0  # random seed (weights, intervention noise, data order)
-FULL: bool = False  # True: every scenario of the source train split, the lite preset's 10 epochs, batch 32
+FULL: bool = False  # True: the whole source train split with the lite preset's recipe (10 epochs, batch 32)
 THREADS: int = 1  # torch CPU threads; these small models are as fast on 1 and stay fast on a busy machine
-SOURCE: str = ""  # source (training) city; "" = the first city with data
-TRAIN_SCENARIOS: int = 8  # scenarios of the source train split used for training + validation (0 = all)
+SOURCE: str = ""  # source (training) city; empty: the first city with data
+TRAIN_SCENARIOS: int = 8  # scenarios of the source train split for training and validation (0: all)
 EPOCHS: int = 3  # passes over the training samples (both learned models)
 BATCH_SIZE: int = 16  # samples per optimiser step
 LR: float = 3e-3  # OneCycleLR peak learning rate (lite preset: 1e-3; a 15-step cycle needs a higher peak)
@@ -305,24 +306,26 @@ print("unseen / in-domain - 1: " + ", ".join(f"{n} {100 * g:+.0f} %" for n, g in
 """)
 
 EVAL_SAYS = md(r"""
-**Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown;
-about 6-15 s of training per model, depending on the machine's load) the unseen-city minFDE6 was 9.7 m for
-PCM-lite, 17.4 m for Wayformer-lite, 8.6 m for constant velocity and 13.8 m for CTRV. So at this budget
+**Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown; about
+6-15 s of training per model, depending on the machine's load) the unseen-city minFDE6 was 9.7 m for PCM-lite,
+17.4 m for Wayformer-lite, 8.6 m for constant velocity and 13.8 m for CTRV. So at this budget
 **constant velocity wins**; PCM-lite comes second and is far ahead of Wayformer-lite, whose learned queries
 start from nothing while PCM's ODE queries start as kinematically plausible arcs (see the wiggles in the
 figure below). CTRV loses to CV: it extrapolates a yaw rate estimated from one second of headings over six
-seconds, and an error $\delta\omega$ moves the end point by about $v\,\delta\omega\,t^2/2$ -- at 15 m/s,
-0.05 rad/s already gives 13 m.
+seconds, and an error $\delta\omega$ moves the end point by about $v\,\delta\omega\,t^2/2$ -- at 15 m/s, 0.05
+rad/s already gives 13 m.
 
-**The gap needs a reference.** The unseen cities are harder than gridtown for *every* method: boulevard is
-70 km/h, riverside winds. Constant velocity, which has nothing city-specific to lose, is +165 % worse there;
+**The gap needs a reference.** The unseen cities are harder than gridtown for *every* method: boulevard is 70
+km/h, riverside winds. Constant velocity, which has nothing city-specific to lose, is +165 % worse there;
 PCM-lite +99 %, Wayformer-lite +18 % (from a bad in-domain start). So compare a learned model's gap with the
 physics baseline's gap, not with zero.
 
-What to expect with more training: `FULL = True` (the whole source split, 10 epochs) and `pcm-lite reproduce`
-(longer runs, 3 seeds) train long enough for the learned models to use the map. The paper's claim is PCM <
-Wayformer on unseen domains (Table I: minFDE6 2.205 vs 2.621 m); check it on your own run in `SUMMARY.md`
-rather than trusting a 10-second model.
+More training is not automatically enough. With `FULL = True` (the whole source split: 232 training samples,
+10 epochs, 80 steps, about a minute) our run gave PCM-lite 9.8 m and Wayformer-lite 17.3 m on the unseen
+cities -- PCM-lite's training loss fell further (to 121, from 227 in the default run), its unseen-city error
+did not, and constant velocity still wins. The paper's claim is PCM < Wayformer on unseen domains (Table I:
+minFDE6 2.205 vs 2.621 m) after 100 epochs on tens of thousands of scenes; `pcm-lite reproduce` trains larger
+runs with 3 seeds -- check the claim on its `SUMMARY.md` rather than on a one-minute model.
 """)
 
 
@@ -454,9 +457,10 @@ SUMMARY = md(r"""
   predictor on any ScenarioNet folder; `pcm_lite.experiments.zero_shot_tables` turns the results into the
   tables of the paper's shape (unseen-city mean, per city, in-domain vs unseen gap) and `qualitative_figure`
   draws Fig. 3.
-- At the classroom budget the physics baselines beat both learned models; that is a statement about seconds of
-  training, not about PCM. The full protocol (longer training, three seeds) is `pcm-lite reproduce`; single
-  models: `pcm-lite evaluate --checkpoint runs/.../best.pt --data data/sample/<city>/test`.
+- At the classroom budget (and at `FULL = True`) constant velocity beats both learned models; that is a
+  statement about seconds to minutes of training on a few hundred samples, not about PCM. The full protocol
+  (longer training, three seeds) is `pcm-lite reproduce`; single models: `pcm-lite evaluate --checkpoint
+  runs/.../best.pt --data data/sample/<city>/test`.
 - **Notebook 09** asks which of PCM's two components matters, and how $k$ and $\lambda$ change the unseen-city
   numbers.
 

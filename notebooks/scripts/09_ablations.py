@@ -38,9 +38,9 @@ them.
 **Paper**: Section IV-F (ablation study: Table III, Table IV "impact of $k$", Fig. 4 "sensitivity of
 $\lambda$") of `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 25 s on 2 CPU cores with the defaults (measured: `notebooks/manifest.json`): one
-classroom-sized training run and its evaluation on four cities. A sweep of the paper's grids is 9 such runs;
-`FULL = True` trains on the whole source split for 10 epochs.
+**Run time**: about 30 s on 2 CPU cores with the defaults, measured on a busy machine
+(`notebooks/manifest.json`): one classroom-sized training run and its evaluation on four cities. A sweep of
+the paper's grids is 9 such runs; `FULL = True` trains on the whole source split for 10 epochs.
 """)
 
 IMPORTS = code(r"""
@@ -90,8 +90,8 @@ LAMBDA_DO: float = 1.0  # weight lambda of L_do in Eq. (7) (Fig. 4: 0, 0.25, 0.5
 USE_DISENTANGLE: bool = True  # component (a) of Table III: intervention do(Z_M^-) + L_do
 USE_ODE: bool = True  # component (b) of Table III: CausalODE rollouts as decoder queries
 RESULTS_JSON: str = ""  # if set: write this run's metrics there as flat JSON (pcm-lite course run --sweep)
-SOURCE: str = ""  # source (training) city; "" = the first city with data
-TRAIN_SCENARIOS: int = 8  # scenarios of the source train split used for training + validation (0 = all)
+SOURCE: str = ""  # source (training) city; empty: the first city with data
+TRAIN_SCENARIOS: int = 8  # scenarios of the source train split for training and validation (0: all)
 EPOCHS: int = 3  # passes over the training samples
 BATCH_SIZE: int = 16  # samples per optimiser step
 LR: float = 3e-3  # OneCycleLR peak learning rate (lite preset: 1e-3; a 15-step cycle needs a higher peak)
