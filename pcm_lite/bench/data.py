@@ -1,23 +1,28 @@
 """``pcm-lite bench data``: how fast the data layer is (goals from the issue next to each number).
 
 (a) synthetic scenarios generated per second (:func:`pcm_lite.synthetic.generate_scenario`, every city),
-goal >= 50/s; (b) samples featurised per second from canonical scenarios already in memory
-(:func:`pcm_lite.features.featurize_scenario`), lite and paper sizes, goal >= 500/s; (c) end to end: read +
-canonicalise + featurise over ``data/sample`` (and the real Waymo files when ``../shared`` is present).
-All numbers are single-process (one core); ``DataLoader`` workers or a second process scale them.
-Introduced in the appendix notebook (benchmarks).
+goal >= 50/s on 2 cores: per city in one process, all cities in one process, and all cities in 2 worker
+processes (:func:`pcm_lite.synthetic.generate_many` with ``jobs=2``, the mechanism of ``make-data --jobs``;
+the scenarios come back to the parent as they would for writing, nothing is written); (b) samples featurised
+per second from canonical scenarios already in memory (:func:`pcm_lite.features.featurize_scenario`), lite
+and paper sizes, goal >= 500/s; (c) end to end: read + canonicalise + featurise over ``data/sample`` (and the
+real Waymo files when ``../shared`` is present). Every row gives the wall-clock rate, the rate per CPU second
+(all processes summed) and the *idle estimate* = per-CPU-s rate x processes, what otherwise idle cores would
+give (the wall rate falls below it on a busy machine). Introduced in the appendix notebook (benchmarks).
 """
 
 from __future__ import annotations
 
+import resource
 import time
 from collections.abc import Callable
 
 from pcm_lite import features, paths
 from pcm_lite.config import FeatureConfig, paper
 
-GOAL_GENERATE = 50.0  #: scenarios per second
+GOAL_GENERATE = 50.0  #: scenarios per second on 2 cores (the issue's bar)
 GOAL_FEATURIZE = 500.0  #: samples per second
+GEN_WORKERS = 2  #: worker processes of the multi-process generation row (the laptop's 2 cores)
 
 
 def _best_rate(fn: Callable[[], int], repeats: int) -> tuple[float, float, int]:
@@ -34,6 +39,27 @@ def _best_rate(fn: Callable[[], int], repeats: int) -> tuple[float, float, int]:
         best = max(best, n / dt if dt > 0 else float("inf"))
         best_cpu = max(best_cpu, n / dc if dc > 0 else float("inf"))
     return best, best_cpu, n
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of this process's children that have ended (``RUSAGE_CHILDREN``)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _generate_rate(tasks: list[tuple[str, int, int]], jobs: int) -> tuple[float, float, list[dict]]:
+    """Generate ``tasks`` with :func:`pcm_lite.synthetic.generate_many`: (per wall s, per CPU s, scenarios).
+
+    CPU time is this process's plus that of the worker processes (counted once the pool has joined them).
+    """
+    from pcm_lite import synthetic
+
+    t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
+    out = list(synthetic.generate_many(tasks, jobs=jobs))
+    dt = time.perf_counter() - t0
+    dc = time.process_time() - c0 + _children_cpu() - k0
+    n = len(out)
+    return n / dt if dt > 0 else float("inf"), n / dc if dc > 0 else float("inf"), out
 
 
 def _sample_folders() -> list:
@@ -71,17 +97,19 @@ def run(args) -> dict:
     """Measure and print the table; return ``{row key: items per second}`` (``None``: not measurable)."""
     quick = bool(getattr(args, "quick", False))
     repeats = getattr(args, "repeats", None) or (1 if quick else 3)
-    n_gen = 3 if quick else 8  # scenarios per city (timed once: generation is the slow part)
+    n_gen = 4 if quick else 12  # scenarios per city (timed once: generation is the slow part)
     lite, big = FeatureConfig(), paper().features
-    rows: list[tuple] = []  # (name, cfg, value, cpu value, unit, goal, note)
+    rows: list[tuple] = []  # (name, cfg, wall rate, cpu rate, idle estimate, unit, goal, note)
     results: dict[str, float | None] = {}
 
-    def add(key: str, name: str, cfg_name: str, rate, unit: str, goal, note: str = "") -> None:
+    def add(key: str, name: str, cfg_name: str, rate, unit: str, goal, note: str = "", procs: int = 1):
         wall, cpu = rate if isinstance(rate, (tuple, list)) else (rate, None)
-        rows.append((name, cfg_name, wall, cpu, unit, goal, note))
+        idle = cpu * procs if cpu is not None else None
+        rows.append((name, cfg_name, wall, cpu, idle, unit, goal, note))
         results[key] = wall
         if cpu is not None:
             results[f"{key}/cpu"] = cpu
+            results[f"{key}/idle"] = idle
 
     scenarios = []
     try:
@@ -92,16 +120,25 @@ def run(args) -> dict:
     except (ImportError, AttributeError) as e:
         add("generate", "generate scenarios", "-", None, "scn/s", GOAL_GENERATE, f"n/a ({e})")
     else:
-        for city in synthetic.CITIES:
-            raws: list = []
-
-            def gen(city=city, raws=raws) -> int:
-                raws[:] = [synthetic.generate_scenario(city, 0, i) for i in range(n_gen)]
-                return n_gen
-
-            *rate, _ = _best_rate(gen, 1)
-            add(f"generate/{city}", f"generate scenarios ({city})", "-", rate, "scn/s", GOAL_GENERATE)
-            scenarios.extend(canonicalize(r, source=f"synthetic:{city}") for r in raws)
+        synthetic.generate_scenario(next(iter(synthetic.CITIES)), 1, 0)  # warm-up (imports, caches)
+        per_city = {city: [(city, 0, i) for i in range(n_gen)] for city in synthetic.CITIES}
+        raws: list = []
+        wall_s = cpu_s = 0.0
+        for city, tasks in per_city.items():
+            wall, cpu, got = _generate_rate(tasks, jobs=1)
+            add(f"generate/{city}", f"generate scenarios ({city}, 1 process)", "-", (wall, cpu), "scn/s",
+                GOAL_GENERATE, f"{len(got)} scenarios")
+            wall_s, cpu_s = wall_s + len(got) / wall, cpu_s + len(got) / cpu
+            raws.extend(got)
+        n_all = len(raws)
+        add("generate/all", "generate scenarios (all cities, 1 process)", "-",
+            (n_all / wall_s, n_all / cpu_s), "scn/s", GOAL_GENERATE, f"{n_all} scenarios (the rows above)")
+        tasks = [t for ts in per_city.values() for t in ts]
+        wall, cpu, _ = _generate_rate(tasks, jobs=GEN_WORKERS)
+        add(f"generate/all/{GEN_WORKERS}proc", f"generate scenarios (all cities, {GEN_WORKERS} processes)",
+            "-", (wall, cpu), "scn/s", GOAL_GENERATE, f"{len(tasks)} scenarios, pool start included",
+            procs=GEN_WORKERS)
+        scenarios.extend(canonicalize(r, source=f"synthetic:{r['metadata']['city']}") for r in raws)
 
     for cfg_name, cfg in (("lite", lite), ("paper", big)):
         if scenarios:
@@ -137,18 +174,22 @@ def run(args) -> dict:
         add("end_to_end/real", "read + canonicalise + featurise (real Waymo)", "lite", rate, "samples/s",
             GOAL_FEATURIZE, f"{n} samples")
 
-    print(f"pcm-lite bench data (one process, best of {repeats}; 'per CPU s' = rate on an idle core)")
+    print(f"pcm-lite bench data (featurise rows: best of {repeats}; generation: timed once)")
+    print("  per CPU s = items per CPU second of all processes; idle est. = per CPU s x processes,")
+    print("  the rate on otherwise idle cores; ok = wall rate >= goal, ok@idle = idle estimate >= goal")
     w = max(len(r[0]) for r in rows)
-    print(f"{'measurement':<{w}}  {'config':<6} {'per wall s':>10} {'per CPU s':>10}  {'unit':<9} "
-          f"{'goal':>7}  ok  note")
-    for name, cfg_name, wall, cpu, unit, goal, note in rows:
-        val = f"{wall:10.0f}" if wall is not None else f"{'n/a':>10}"
-        cval = f"{cpu:10.0f}" if cpu is not None else f"{'':>10}"
+    print(f"{'measurement':<{w}}  {'config':<6} {'per wall s':>10} {'per CPU s':>10} {'idle est.':>10}  "
+          f"{'unit':<9} {'goal':>7}  ok  ok@idle  note")
+    for name, cfg_name, wall, cpu, idle, unit, goal, note in rows:
+        val = f"{wall:10.1f}" if wall is not None else f"{'n/a':>10}"
+        cval = f"{cpu:10.1f}" if cpu is not None else f"{'':>10}"
+        ival = f"{idle:10.1f}" if idle is not None else f"{'':>10}"
         ok = "-" if wall is None or goal is None else ("yes" if wall >= goal else "NO")
+        ok_i = "-" if idle is None or goal is None else ("yes" if idle >= goal else "NO")
         goal_s = f">= {goal:g}" if goal is not None else "-"
-        print(f"{name:<{w}}  {cfg_name:<6} {val} {cval}  {unit:<9} {goal_s:>7}  {ok:<3} {note}")
+        print(f"{name:<{w}}  {cfg_name:<6} {val} {cval} {ival}  {unit:<9} {goal_s:>7}  {ok:<3} {ok_i:<7}  "
+              f"{note}")
     busy = [c / v for _, _, v, c, *_ in rows if v and c]
     if busy and max(busy) > 1.3:
-        print(f"note: the machine is busy (wall rates up to {max(busy):.1f}x below CPU rates); "
-              "the 'ok' column uses wall time")
+        print(f"note: the machine is busy (wall rates up to {max(busy):.1f}x below per-CPU-s rates)")
     return results

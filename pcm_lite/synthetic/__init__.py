@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -26,6 +26,7 @@ __all__ = [
     "CITIES",
     "CityPreset",
     "generate_scenario",
+    "generate_many",
     "iter_scenarios",
     "make_dataset",
     "scenario_rng",
@@ -79,11 +80,32 @@ def iter_scenarios(city: str, n: int, seed: int) -> Iterator[dict]:
         yield generate_scenario(city, seed, i)
 
 
-def _generate_for_split(args: tuple[str, int, int, str]) -> dict:
-    city, seed, index, split = args
+def _generate_task(task: tuple) -> dict:
+    """One task of :func:`generate_many`: ``(city, seed, index)``, or ``(city, seed, index, split)``."""
+    city, seed, index, *split = task
     sc = generate_scenario(city, seed, index)
-    sc["metadata"]["split"] = split
+    if split:
+        sc["metadata"]["split"] = split[0]
     return sc
+
+
+def generate_many(tasks: Iterable[tuple], jobs: int = 1, chunksize: int = 4) -> Iterator[dict]:
+    """Yield :func:`generate_scenario` for each ``(city, seed, index)`` task, in order.
+
+    ``jobs > 1`` generates in that many worker processes (``fork`` where available: ``spawn`` re-imports
+    ``__main__``, which fails for stdin scripts), ``chunksize`` tasks at a time; the scenarios are the same
+    for any ``jobs`` (each is a pure function of its task). A task may carry a fourth item, the split name
+    written to ``metadata["split"]`` (what :func:`make_dataset` passes).
+    """
+    tasks = [tuple(t) for t in tasks]
+    if jobs > 1:
+        import multiprocessing as mp
+
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with mp.get_context(method).Pool(jobs) as pool:
+            yield from pool.imap(_generate_task, tasks, chunksize=chunksize)
+    else:
+        yield from map(_generate_task, tasks)
 
 
 def make_dataset(
@@ -107,21 +129,7 @@ def make_dataset(
     if n < 1:
         raise ValueError(f"make_dataset: n must be >= 1, got {n}")
     tasks = [(city, int(seed), i, split) for i in range(n)]
-
-    def gen() -> Iterator[dict]:
-        if jobs > 1:
-            import multiprocessing as mp
-
-            # fork where available: spawn re-imports __main__, which fails for stdin scripts
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            with mp.get_context(method).Pool(jobs) as pool:
-                yield from _progress(
-                    pool.imap(_generate_for_split, tasks, chunksize=4), n, city, split, progress
-                )
-        else:
-            yield from _progress(map(_generate_for_split, tasks), n, city, split, progress)
-
-    return write_dataset(out, gen())
+    return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, city, split, progress))
 
 
 def _progress(it, n: int, city: str, split: str, on: bool):
