@@ -1,8 +1,8 @@
 """Dataclass configs with two presets: ``lite`` (trains on 2 CPU cores in minutes) and ``paper``.
 
 ``paper`` uses the sizes of the paper's Section IV-B: d = 240, 384 polylines x 20 points, 6 ODE MLPs of
-hidden 200 (3 layers), a Perceiver encoder with 1 cross- and 2 self-attention layers, 8 decoder layers, dopri5,
-k = 0.5, lambda = 1. Where the paper is silent the choice is documented on the field.
+hidden 200 (3 layers), a Perceiver encoder with 1 cross- and 2 self-attention layers, 8 decoder layers,
+dopri5,k = 0.5, lambda = 1. Where the paper is silent the choice is documented on the field.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ class FeatureConfig:
     map_radius: float = 80.0  #: metres around the target within which polylines are considered
     agent_radius: float = 60.0  #: metres around the target within which neighbours are considered
     predict_types: tuple[str, ...] = ("VEHICLE",)  #: agent types that become prediction targets
-    min_future_steps: int = 10  #: a target needs at least this many valid future steps (else skipped, counted)
+    min_future_steps: int = 10  #: fewer valid future steps -> target skipped, counted
 
     def key(self) -> str:
         """A short stable hash of this config, used to key the preprocessing cache."""

@@ -1,7 +1,8 @@
 """The canonical in-memory scenario that every converter variant is normalised into.
 
 Real ScenarioNet files differ by converter (float ``valid``, ``(T, 1)`` sizes, 2-D polylines, Python lists,
-int vs str ids, swapped nuScenes ego size, ...). :func:`pcm_lite.scenarionet.canonicalize` maps all of them onto
+int vs str ids, swapped nuScenes ego size, ...). :func:`pcm_lite.scenarionet.canonicalize` maps all of
+them onto
 the dataclasses below, so that :mod:`pcm_lite.features` sees exactly one form. Introduced in
 ``notebooks/01_scenarios.ipynb``.
 """

@@ -27,7 +27,8 @@ def set_threads(n: int | None = None) -> int:
 def check_close(name: str, got, want, rtol: float = 1e-5, atol: float = 1e-6) -> None:
     """Raise ``AssertionError`` with a helpful message unless ``got`` and ``want`` agree within tolerance.
 
-    In the spirit of nn-zero-to-hero's ``cmp``: reports shapes, the largest absolute difference and where it is.
+    In the spirit of nn-zero-to-hero's ``cmp``: reports shapes, the largest absolute difference and
+    where it is.
     """
     g = torch.as_tensor(np.asarray(got) if not torch.is_tensor(got) else got).detach().double()
     w = torch.as_tensor(np.asarray(want) if not torch.is_tensor(want) else want).detach().double()
@@ -35,7 +36,8 @@ def check_close(name: str, got, want, rtol: float = 1e-5, atol: float = 1e-6) ->
         raise AssertionError(f"{name}: shape {tuple(g.shape)} but expected {tuple(w.shape)}")
     if not torch.allclose(g, w, rtol=rtol, atol=atol, equal_nan=False):
         diff = (g - w).abs()
-        idx = tuple(int(i) for i in np.unravel_index(int(diff.argmax()), tuple(diff.shape))) if diff.ndim else ()
+        flat = int(diff.argmax())
+        idx = tuple(int(i) for i in np.unravel_index(flat, tuple(diff.shape))) if diff.ndim else ()
         raise AssertionError(
             f"{name}: max |got - want| = {float(diff.max()):.3g} at index {idx} "
             f"(got {float(g[idx]):.6g}, want {float(w[idx]):.6g}; rtol={rtol}, atol={atol})"

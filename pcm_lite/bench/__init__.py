@@ -8,6 +8,6 @@
 #: benchmark name -> (module, one-line description)
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "data": ("pcm_lite.bench.data", "scenarios generated / samples featurised per second"),
-    "latency": ("pcm_lite.bench.latency", "median inference latency at batch 1, ODE evaluations, batched vs loop"),
+    "latency": ("pcm_lite.bench.latency", "latency at batch 1, ODE evaluations, batched vs loop"),
     "train": ("pcm_lite.bench.train", "training throughput (samples/s) for lite and paper"),
 }
