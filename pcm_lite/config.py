@@ -2,7 +2,7 @@
 
 ``paper`` uses the sizes of the paper's Section IV-B: d = 240, 384 polylines x 20 points, 6 ODE MLPs of
 hidden 200 (3 layers), a Perceiver encoder with 1 cross- and 2 self-attention layers, 8 decoder layers,
-dopri5,k = 0.5, lambda = 1. Where the paper is silent the choice is documented on the field.
+dopri5, k = 0.5, lambda = 1. Where the paper is silent the choice is documented on the field.
 """
 
 from __future__ import annotations
