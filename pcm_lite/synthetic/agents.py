@@ -24,12 +24,13 @@ class Pedestrians:
             p for p in (_clip_square(sw, map_half) for sw in net.sidewalks) if p is not None and len(p) > 12
         ]
         cws = [i for i, c in enumerate(net.crosswalks) if np.all(np.abs(c["center"]) < map_half - 3)]
-        total = sum(arclength(p)[-1] for p in walks)
+        walk_arcs = {(j, False): arclength(p) for j, p in enumerate(walks)}  # (walk, reversed) -> arc lengths
+        total = sum(walk_arcs[j, False][-1] for j in range(len(walks)))
         n = int(rng.poisson(city.pedestrians * total / 100.0))
         n_cross = int(rng.binomial(n, city.crossing_fraction)) if cws else 0
         paths, gate, cw, on, off, vdes = [], [], [], [], [], []
         for k in range(n):
-            v = float(np.clip(rng.normal(1.3, 0.2), 0.7, 1.9)) if rng.random() > 0.12 else 0.0
+            v = float(min(max(rng.normal(1.3, 0.2), 0.7), 1.9)) if rng.random() > 0.12 else 0.0  # np.clip
             need = max(v, 0.3) * duration + 6.0
             if k < n_cross:
                 ci = cws[int(rng.integers(len(cws)))]
@@ -48,13 +49,15 @@ class Pedestrians:
             else:
                 if not walks:
                     continue
-                p = walks[int(rng.integers(len(walks)))]
-                if rng.random() < 0.5:
-                    p = p[::-1]
-                s = arclength(p)
+                j = int(rng.integers(len(walks)))
+                back_dir = bool(rng.random() < 0.5)
+                p = walks[j][::-1] if back_dir else walks[j]
+                s = walk_arcs.get((j, back_dir))
+                if s is None:
+                    s = walk_arcs[j, back_dir] = arclength(p)
                 a = rng.uniform(0, max(s[-1] - 2.0, 0.1))
-                piece = resample(p, PED_STEP, a, s[-1])
-                ext = piece[-1] + tangents(piece)[-1] * max(need, 1.0)
+                piece = resample(p, PED_STEP, a, s[-1], arc=s)
+                ext = piece[-1] + tangents(piece[-2:])[-1] * max(need, 1.0)  # the last tangent of the piece
                 pts = resample(np.vstack([piece, ext[None]]), PED_STEP)
                 gate.append(1e9)
                 on.append(1e9)
@@ -68,7 +71,12 @@ class Pedestrians:
         for i, p in enumerate(paths):
             self.path[i, : len(p)] = p
             self.path[i, len(p) :] = p[-1]
-        self.tan = np.stack([tangents(p) for p in self.path]) if self.n else np.zeros((0, m, 2))
+        # unit tangents (central differences) of every path at once: tangents() row by row
+        pa = self.path
+        tan = self.tan = np.empty_like(pa)  # (n, m, 2)
+        tan[:, 1:-1] = pa[:, 2:] - pa[:, :-2]
+        tan[:, 0], tan[:, -1] = pa[:, 1] - pa[:, 0], pa[:, -1] - pa[:, -2]
+        tan /= np.maximum(np.hypot(tan[..., 0], tan[..., 1]), 1e-9)[..., None]
         self.vdes = np.array(vdes)
         self.v = self.vdes.copy()
         self.s = np.zeros(self.n)

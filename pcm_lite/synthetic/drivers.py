@@ -329,7 +329,7 @@ def simulate(
             # leader: other agents on lanes that lie ahead on my route (FAR: lane not on my route)
             lj = lane_atf.take(ik)
             own = np.where(lj < n_l, Mf.take(row_M + lj), 0.0)  # j's arc where its lane starts (0: off graph)
-            rel = M[:, lj] + (s - own - s[:, None])  # (N, N) j's rear axle ahead of mine along my route
+            rel = M.take(lj, axis=1) + (s - own - s[:, None])  # (N, N) j's rear axle ahead of me on my route
             ok = (rel > 0.1) & (rel < 100.0) & act_ne
             gap = np.where(ok, rel + rear_row, np.inf)
             jl = gap.argmin(axis=1)
@@ -373,12 +373,13 @@ def simulate(
             # blocked by a conflicting movement inside, or by one with priority arriving within my gap
             a_idx = _nz(appr)
             eta = d.take(a_idx) / np.maximum(v.take(a_idx), 1.0)
-            blocked = (conf_prio[:, a_idx] & (eta[None, :] < gap_acc_col)).any(axis=1)
+            blocked = (conf_prio.take(a_idx, axis=1) & (eta[None, :] < gap_acc_col)).any(axis=1)
             if any_aw:  # all-way stops: whoever stopped first goes first
                 w_idx = _nz(appr & stopped)
-                fcfs = (conf[:, w_idx] & (stopped_at[w_idx][None, :] < stopped_at[:, None])).any(axis=1)
+                w_at = stopped_at.take(w_idx)[None, :]
+                fcfs = (conf.take(w_idx, axis=1) & (w_at < stopped_at[:, None])).any(axis=1)
                 blocked = np.where(aw, fcfs, blocked)
-            busy = conf[:, _nz(inside | (committed & appr))].any(axis=1)
+            busy = conf.take(_nz(inside | (committed & appr)), axis=1).any(axis=1)
             waited = np.where(appr & (v < 0.5) & (d < 12.0), waited + DT_C, waited)
             impatient = appr & (waited > patience)
             if impatient.any():  # long waits (right-before-left deadlocks): the longest waiter goes
@@ -390,7 +391,7 @@ def simulate(
             # ties (two conflicting drivers cleared in the same step): the lower index goes first
             c_idx = _nz(appr & permitted & ~committed)
             if len(c_idx):
-                permitted &= ~(conf[:, c_idx] & lower[:, c_idx]).any(axis=1) | committed
+                permitted &= ~(conf.take(c_idx, axis=1) & lower.take(c_idx, axis=1)).any(axis=1) | committed
             committed |= appr & permitted & (d < np.maximum(3.0, v * v / two_b + 2.0))
             closed = appr & ~committed & ~permitted
             stop_now = appr & stop_req & ~stopped
@@ -415,7 +416,7 @@ def simulate(
                 occ = peds._occupied_ext()  # (n_crosswalks + 1,), the last entry (no crosswalk) False
                 if occ.any():
                     dcw = cw_arcs - s_front[:, None]
-                    hit = occ[cw_ids] & (dcw > -0.5)
+                    hit = occ.take(cw_ids) & (dcw > -0.5)
                     g_cw = np.where(hit, dcw + s0_col, np.inf).min(axis=1)
             if trace is not None:
                 trace[-1].update(g_gate=g_gate.copy(), g_cw=g_cw.copy())

@@ -109,10 +109,9 @@ def bezier(p0, t0, p1, t1, step: float = 1.0) -> np.ndarray:
 def _clip_square(pts: np.ndarray, half: float) -> np.ndarray | None:
     """Longest run of points inside ``|x|, |y| <= half`` (None if fewer than 2)."""
     a = np.abs(pts)
-    m = np.maximum(a[:, 0], a[:, 1])  # (N,) the larger coordinate of each point
-    if m.max() <= half:
+    if a.max() <= half:
         return pts
-    inside = m <= half
+    inside = np.maximum(a[:, 0], a[:, 1]) <= half  # (N,) both coordinates within the square
     idx = inside.nonzero()[0]
     if len(idx) < 2:
         return None
@@ -354,10 +353,11 @@ def _crossings(
         return []  # the bounding boxes do not overlap
     ia = np.r_[np.arange(0, len(a) - 1, step), len(a) - 1]
     ib = np.r_[np.arange(0, len(b) - 1, step), len(b) - 1]
-    sa = (arclength(a) if arc_a is None else arc_a)[ia]
-    sb = (arclength(b) if arc_b is None else arc_b)[ib]
-    p, r = a[ia[:-1]], a[ia[1:]] - a[ia[:-1]]  # (na, 2)
-    q, s = b[ib[:-1]], b[ib[1:]] - b[ib[:-1]]  # (nb, 2)
+    sa = (arclength(a) if arc_a is None else arc_a).take(ia)
+    sb = (arclength(b) if arc_b is None else arc_b).take(ib)
+    pa, pb = a.take(ia, axis=0), b.take(ib, axis=0)  # the subsampled points
+    p, r = pa[:-1], pa[1:] - pa[:-1]  # (na, 2)
+    q, s = pb[:-1], pb[1:] - pb[:-1]  # (nb, 2)
     rxs = r[:, None, 0] * s[None, :, 1] - r[:, None, 1] * s[None, :, 0]  # (na, nb)
     qp = q[None] - p[:, None]  # (na, nb, 2)
     with np.errstate(divide="ignore", invalid="ignore"):

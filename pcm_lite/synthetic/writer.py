@@ -243,7 +243,7 @@ def _every_second(p: np.ndarray) -> np.ndarray:
     idx = _EVERY_SECOND.get(len(p))
     if idx is None:
         idx = _EVERY_SECOND[len(p)] = np.r_[np.arange(0, len(p) - 1, 2), len(p) - 1]
-    return p[idx]
+    return p.take(idx, axis=0)
 
 
 def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
