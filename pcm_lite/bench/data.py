@@ -13,6 +13,8 @@ give (the wall rate falls below it on a busy machine). Introduced in the appendi
 
 from __future__ import annotations
 
+import gc
+import os
 import resource
 import time
 from collections.abc import Callable
@@ -54,9 +56,16 @@ def _generate_rate(tasks: list[tuple[str, int, int]], jobs: int) -> tuple[float,
     """
     from pcm_lite import synthetic
 
-    t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
-    out = list(synthetic.generate_many(tasks, jobs=jobs))
-    dt = time.perf_counter() - t0
+    # objects alive before (torch, the harness) move to the permanent GC generation: a full collection
+    # walking them is a cost of this process, not of the generator (``make-data`` does not import torch)
+    gc.collect()
+    gc.freeze()
+    try:
+        t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
+        out = list(synthetic.generate_many(tasks, jobs=jobs))
+        dt = time.perf_counter() - t0
+    finally:
+        gc.unfreeze()
     dc = time.process_time() - c0 + _children_cpu() - k0
     n = len(out)
     return n / dt if dt > 0 else float("inf"), n / dc if dc > 0 else float("inf"), out
@@ -175,6 +184,12 @@ def run(args) -> dict:
             GOAL_FEATURIZE, f"{n} samples")
 
     print(f"pcm-lite bench data (featurise rows: best of {repeats}; generation: timed once)")
+    try:
+        load = os.getloadavg()[0]
+        print(f"  load average (1 min) {load:.2f} on {os.cpu_count() or 1} cores")
+        results["load_avg_1min"] = load
+    except (AttributeError, OSError):  # not available on this platform
+        pass
     print("  per CPU s = items per CPU second of all processes; idle est. = per CPU s x processes,")
     print("  the rate on otherwise idle cores; ok = wall rate >= goal, ok@idle = idle estimate >= goal")
     w = max(len(r[0]) for r in rows)
