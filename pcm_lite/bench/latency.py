@@ -19,7 +19,12 @@ noise from other processes on the same cores shows):
    (:meth:`pcm_lite.neural_ode.NeuralODE.forward_loop`), same solver, same weights; the two are timed
    alternately, call by call, so that both see the same background load.
 
-All numbers are wall-clock on whatever machine runs it; they are printed, never asserted.
+Within each table the entries are timed round-robin, call by call, so that a change in background load
+hits all of them alike (relative numbers stay fair even on a busy machine; absolute ones do not). The
+1-minute load average is printed before and after, and the OpenMP wait policy: ``import pcm_lite`` sets
+``OMP_WAIT_POLICY=PASSIVE`` unless it is set already, which slows multi-threaded batch-1 inference (run
+``OMP_WAIT_POLICY=ACTIVE pcm-lite bench latency`` or ``--threads 1`` to compare). All numbers are
+wall-clock on whatever machine runs it; they are printed, never asserted.
 """
 
 from __future__ import annotations
@@ -98,24 +103,23 @@ def _solver_label(cfg) -> str:
 def _bench_models(presets: dict[str, Config], repeats: int, warmup: int) -> dict:
     from pcm_lite.baselines import CTRV, ConstantVelocity
 
-    rows = {}
+    entries = []  # (label, model, batch, goal)
     for size, cfg in presets.items():
         batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
         for name in ("pcm", "wayformer"):
             torch.manual_seed(0)
-            model = build_model(name, cfg).eval()
-            with torch.inference_mode():
-                stats = time_call(lambda m=model, b=batch: m(b), repeats, warmup)
-            ode = model.decoder.ode
             label = f"PCM {size}" if name == "pcm" else f"Wayformer-lite {size}"
-            rows[label] = dict(stats, params=count_parameters(model), nfe=ode.nfe if ode is not None else 0,
-                               solver=_solver_label(model.cfg) if ode is not None else "-",
-                               goal_ms=GOALS_MS[size] if name == "pcm" else None)
+            goal = GOALS_MS[size] if name == "pcm" else None
+            entries.append((label, build_model(name, cfg).eval(), batch, goal))
     batch = random_batch(presets["lite"].features, 1, torch.Generator().manual_seed(0))
-    for label, base in (("ConstantVelocity", ConstantVelocity()), ("CTRV", CTRV())):
-        with torch.inference_mode():
-            stats = time_call(lambda m=base, b=batch: m(b), repeats, warmup)
-        rows[label] = dict(stats, params=0, nfe=0, solver="-", goal_ms=None)
+    entries += [("ConstantVelocity", ConstantVelocity(), batch, None), ("CTRV", CTRV(), batch, None)]
+    with torch.inference_mode():  # round-robin: every model sees the same background load
+        stats = time_calls([lambda m=m, b=b: m(b) for _, m, b, _ in entries], repeats, warmup)
+    rows = {}
+    for (label, model, _, goal), st in zip(entries, stats):
+        ode = model.decoder.ode if isinstance(model, PCM) else None
+        rows[label] = dict(st, params=count_parameters(model), nfe=ode.nfe if ode is not None else 0,
+                           solver=_solver_label(model.cfg) if ode is not None else "-", goal_ms=goal)
     return rows
 
 
@@ -127,19 +131,18 @@ def _bench_solvers(presets: dict[str, Config], repeats: int, warmup: int) -> dic
         batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
         ref_ode = _with_method(base, "dopri5").decoder.ode
         ref_ode.cfg = dataclasses.replace(ref_ode.cfg, ode_rtol=1e-7, ode_atol=1e-7)
+        models = [_with_method(base, method, step) for method, step in METHODS]
         with torch.inference_mode():
             ref = ref_ode(batch.state0)
-        rows = {}
-        for method, step in METHODS:
-            model = _with_method(base, method, step)
-            ode = model.decoder.ode
-            with torch.inference_mode():
-                roll = time_call(lambda o=ode, s=batch.state0: o(s), repeats, warmup)
-                nfe = ode.nfe
+            roll_fns = [lambda o=m.decoder.ode, s=batch.state0: o(s) for m in models]
+            rolls = time_calls(roll_fns, repeats, warmup)
+            fulls = time_calls([lambda m=m, b=batch: m(b) for m in models], repeats, warmup)
+            rows = {}
+            for model, roll, full in zip(models, rolls, fulls):
+                ode = model.decoder.ode
                 err = float((ode(batch.state0)[..., :2] - ref[..., :2]).norm(dim=-1).max())
-                full = time_call(lambda m=model, b=batch: m(b), repeats, warmup)
-            rows[_solver_label(model.cfg)] = {"nfe": nfe, "rollout_ms": roll["median_ms"],
-                                              "model_ms": full["median_ms"], "max_err_m": err}
+                rows[_solver_label(model.cfg)] = {"nfe": ode.nfe, "rollout_ms": roll["median_ms"],
+                                                  "model_ms": full["median_ms"], "max_err_m": err}
         out[size] = {"reference_nfe": ref_ode.nfe, "methods": rows}
     return out
 
@@ -167,8 +170,14 @@ def run(args) -> dict:
     repeats = int(getattr(args, "repeats", None) or (10 if quick else 50))
     warmup = 2 if quick else 5
     presets = {"lite": lite(), "paper": paper()}
+    policy = os.environ.get("OMP_WAIT_POLICY", "unset (spin, then sleep)")
     print(f"latency at batch 1 on CPU: torch {torch.__version__}, {threads} thread(s), "
-          f"{platform.processor() or platform.machine()}; {warmup} warm-up + {repeats} timed calls, median")
+          f"OMP_WAIT_POLICY={policy}, {platform.processor() or platform.machine()}; "
+          f"{warmup} warm-up + {repeats} timed calls, median")
+    if threads > 1 and policy.upper() == "PASSIVE":
+        print("note: PASSIVE (pcm_lite's default, good for training on a busy laptop) puts idle OpenMP "
+              "threads to sleep after every op; batch-1 inference is thousands of tiny ops, so it can be "
+              "several times slower than with OMP_WAIT_POLICY=ACTIVE or --threads 1")
     load0 = _load_warning()
 
     models = _bench_models(presets, repeats, warmup)
@@ -197,5 +206,5 @@ def run(args) -> dict:
         print(f"{size:<22}  {r['solver']:<31}{r['batched_ms']:>11.2f}{r['loop_ms']:>9.2f}"
               f"{r['speedup']:>9.2f}x" + ("" if r["same_result"] else "  (results differ!)"))
     load1 = _load_warning()
-    return {"threads": threads, "repeats": repeats, "models": models, "solvers": solvers,
-            "batched_vs_loop": loop, "load_avg_1min": [load0, load1]}
+    return {"threads": threads, "omp_wait_policy": policy, "repeats": repeats, "models": models,
+            "solvers": solvers, "batched_vs_loop": loop, "load_avg_1min": [load0, load1]}
