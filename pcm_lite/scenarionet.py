@@ -21,6 +21,7 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import sys
 import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
@@ -305,15 +306,21 @@ def _dump(obj: object, path: Path) -> None:
 
 
 def _plain(obj: object) -> object:
-    """Arrays -> lists, numpy scalars -> Python ones, sets -> sorted tuples (as ScenarioNet's summaries)."""
+    """Arrays -> lists, numpy scalars -> Python ones, sets -> sorted tuples (as ScenarioNet's summaries).
+
+    Strings are interned, so that the pickler's memo (keyed by object identity) shares exactly the equal
+    strings: the summary's bytes then depend on its values only, not on which process built each entry.
+    """
+    if isinstance(obj, str):
+        return sys.intern(obj)
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, (set, frozenset)):
-        return tuple(sorted(obj, key=lambda x: (type(x).__name__, repr(x))))
+        return tuple(sorted((_plain(v) for v in obj), key=lambda x: (type(x).__name__, repr(x))))
     if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
+        return {_plain(k): _plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return type(obj)(_plain(v) for v in obj)
     return obj

@@ -140,6 +140,22 @@ def test_writer_bytes_are_deterministic_across_hash_seeds(tmp_path):
         assert pa.read_bytes() == pb.read_bytes(), pa.name
 
 
+def test_summary_bytes_do_not_depend_on_object_identity(tmp_path, tiny_raw_scenario):
+    """Entries built in other processes (``make-data --jobs``) share no objects: the bytes must not care."""
+    import copy
+    import pickle
+
+    shared = [tiny_raw_scenario(index=i) for i in range(3)]
+    for raw in shared:  # one str object and one set object reused across entries, as in one process
+        raw["metadata"]["city"] = shared[0]["metadata"]["city"]
+        raw["metadata"]["number_summary"]["object_types"] = {"VEHICLE", "PEDESTRIAN"}
+    apart = [pickle.loads(pickle.dumps(copy.deepcopy(r))) for r in shared]  # as if from worker processes
+    sn.write_dataset(tmp_path / "a", shared)
+    sn.write_dataset(tmp_path / "b", apart)
+    for name in (sn.SUMMARY_FILE, sn.MAPPING_FILE):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+
+
 def test_real_scenario_round_trips_through_the_writer(tmp_path, real_dir):
     folder = real_dir / "waymo-metadrive-assets"
     _, files, mapping = sn.read_dataset_summary(folder)
