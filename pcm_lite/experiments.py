@@ -279,10 +279,8 @@ def run_spec(spec: dict) -> dict:
     ``max_steps``, ``threads``, ``progress``. Writes ``<run_dir>/result.json``. Module-level so that a process
     pool can run it.
     """
-    from pcm_lite.train import load_checkpoint, train
-    from pcm_lite.utils import set_threads
-
-    set_threads(spec.get("threads"))
+    from pcm_lite.train import load_checkpoint, train, training_threads
+    training_threads(spec.get("threads"))
     run_dir = Path(spec["run_dir"])
     done = run_dir / "result.json"
     if done.is_file():

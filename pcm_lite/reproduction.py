@@ -61,11 +61,10 @@ def reproduce(
     fig_dir = Path(figures_dir) if figures_dir is not None else out_dir / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir.mkdir(parents=True, exist_ok=True)
-    from pcm_lite.utils import set_threads
+    from pcm_lite.train import training_threads
 
-    # with parallel single-threaded runs, the main process (evaluation, latency) uses one thread as well:
-    # two intra-op threads on a busy 2-core machine can be 5x slower than one (oversubscription)
-    set_threads(plan.threads if plan.threads is not None else (1 if jobs > 1 else None))
+    # one thread unless told otherwise (see training_threads: two are slower for these small models)
+    training_threads(plan.threads)
     walls: dict[str, float] = {}
 
     t = time.perf_counter()

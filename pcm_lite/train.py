@@ -47,6 +47,20 @@ from pcm_lite.utils import seed_everything, set_threads
 MODEL_ALIASES: dict[str, str] = {"wayformer_lite": "wayformer"}
 
 
+def training_threads(threads: int | None = None) -> int:
+    """Set and return torch's intra-op threads for training: ``threads``, else ``$PCM_LITE_THREADS``, else 1.
+
+    Why 1 and not the machine's 2 cores: PCM-lite's steps are many small ops (60 RK4 steps of 6 small MLPs),
+    and two intra-op threads cost more in synchronisation than they gain. Measured with
+    ``pcm-lite bench train`` on the course's 2-core machine (lite preset, batch 32): PCM 129 samples/s on one
+    thread vs 36 on two; Wayformer-lite 733 vs 404. Use the second core with a second run
+    (``pcm-lite reproduce --jobs 2``) instead. Introduced in ``notebooks/07_training.ipynb``.
+    """
+    import os
+
+    return set_threads(int(threads or os.environ.get("PCM_LITE_THREADS", 1)))
+
+
 class NonFiniteLossError(RuntimeError):
     """Raised when the loss (or the gradient norm) of a training step is NaN or infinite.
 
@@ -316,13 +330,14 @@ def train(
     whole run (the schedule is laid over the capped length). ``stop_after_epoch`` stops early as if the run
     had been interrupted (the schedule keeps its full length) -- used to test resuming. Returns a dict with
     the checkpoint paths, the history and the best validation metrics. Writes ``train_log.csv`` (per step) and
-    ``history.json`` (per epoch). ``device``: default CUDA when available (``cuda:$LOCAL_RANK`` under
-    ``torchrun``), else CPU. Under an initialised ``torch.distributed`` process group (``torchrun``) the model
-    is wrapped in ``DistributedDataParallel``, every rank takes an equal share of each epoch's batches and
-    rank 0 writes the checkpoints and logs. Introduced in ``notebooks/07_training.ipynb``.
+    ``history.json`` (per epoch). ``threads``: see :func:`training_threads` (default 1). ``device``: default
+    CUDA when available (``cuda:$LOCAL_RANK`` under ``torchrun``), else CPU. Under an initialised
+    ``torch.distributed`` process group (``torchrun``) the model is wrapped in ``DistributedDataParallel``,
+    every rank takes an equal share of each epoch's batches and rank 0 writes the checkpoints and logs.
+    Introduced in ``notebooks/07_training.ipynb``.
     """
     t_start = time.perf_counter()
-    set_threads(threads)
+    training_threads(threads)
     rank, world = _dist_info()
     device = _resolve_device(device)
     out_dir = Path(out_dir) if out_dir is not None else _default_out_dir(cfg, model_name)

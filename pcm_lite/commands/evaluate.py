@@ -27,16 +27,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default=None, help="file stem (default: the model or baseline name)")
     parser.add_argument("--config", default="lite", help="feature preset for a baseline (default lite)")
     parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default $PCM_LITE_THREADS or 1)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate, write JSON + markdown, print the table."""
     from pcm_lite import paths
     from pcm_lite.evaluate import evaluate, load_predictor, metrics_table, write_evaluation
-    from pcm_lite.utils import set_threads
+    from pcm_lite.train import training_threads
 
-    set_threads(args.threads)
+    training_threads(args.threads)
     folders = [Path(f) for f in args.data]
     for f in folders:
         if not (f / "dataset_summary.pkl").is_file():

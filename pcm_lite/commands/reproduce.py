@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "which is also robust on a busy laptop; 1 = one run at a time with --threads threads)",
     )
     parser.add_argument(
-        "--threads", type=int, default=None, help="torch threads (default $PCM_LITE_THREADS or 2)"
+        "--threads", type=int, default=None, help="torch threads (default $PCM_LITE_THREADS or 1)"
     )
     parser.add_argument(
         "--skip",
@@ -96,9 +96,9 @@ def run(args: argparse.Namespace) -> int:
         skip += [x for x in ("ablation", "k", "lambda", "latency") if x not in args.only]
         if args.only == ["latency"]:
             from pcm_lite.reproduction import latency_table
-            from pcm_lite.utils import set_threads
+            from pcm_lite.train import training_threads
 
-            set_threads(args.threads)
+            training_threads(args.threads)
             fig = Path(args.figures) if args.figures else out / "figures"
             res = latency_table(plan, out, fig)
             print(res["text"])

@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="cap the optimiser steps of the run")
     parser.add_argument("--resume", default=None, help="continue from this last.pt (same config)")
     parser.add_argument(
-        "--threads", type=int, default=None, help="torch threads (default $PCM_LITE_THREADS or 2)"
+        "--threads", type=int, default=None, help="torch threads (default $PCM_LITE_THREADS or 1)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
