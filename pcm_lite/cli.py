@@ -24,7 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """Build the argument parser (only importing ``only``'s module when given)."""
-    parser = argparse.ArgumentParser(prog="pcm-lite", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="pcm-lite",
+        description="pcm-lite: the Physics-guided Causal Model course at laptop scale (one sub-command per job).",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod_name, help_text) in COMMANDS.items():
         if name != only:
