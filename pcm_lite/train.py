@@ -279,6 +279,33 @@ def _finite_or_raise(value: torch.Tensor, what: str, where: str, batch, last: Pa
     )
 
 
+def train_step(model: nn.Module, batch, optimizer, scheduler, loss_fn: Callable, grad_clip: float,
+               where: str = "", checkpoint: Path | None = None, world: int = 1) -> dict:
+    """One optimisation step: forward, loss, backward, clip the gradient norm, AdamW step, scheduler step.
+
+    Raises :class:`NonFiniteLossError` (naming ``where`` and the batch's scenario:track ids) *before* the
+    optimiser step when the loss or the gradient norm is NaN/inf, so no NaN ever reaches the weights.
+    ``world > 1``: the check is agreed on by all ranks (all stop together). Returns floats ``loss``,
+    ``grad_norm``, ``lr`` (the rate used by this step) and ``parts`` (the loss terms).
+    Introduced in ``notebooks/07_training.ipynb``.
+    """
+    last = Path(checkpoint) if checkpoint is not None else Path("<none>")
+    out = model(batch)
+    loss, parts = loss_fn(out, batch)
+    _finite_or_raise(_all_ranks(loss.detach(), world), "loss", where or "this step", batch, last)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    _finite_or_raise(_all_ranks(gnorm.detach(), world), "gradient norm", where or "this step", batch, last)
+    lr = float(scheduler.get_last_lr()[0] if scheduler is not None else optimizer.param_groups[0]["lr"])
+    optimizer.step()
+    if scheduler is not None:
+        scheduler.step()
+    return {"loss": float(loss.detach()), "grad_norm": float(gnorm), "lr": lr,
+            "parts": {k: float(v) for k, v in (parts or {}).items()}}
+
+
 def validate(model: nn.Module, loader, loss_of: Callable | None = None) -> dict[str, float]:
     """The four metrics (sample-weighted means) of ``model`` in eval mode over ``loader``, plus
     ``val_nll``."""
@@ -414,27 +441,20 @@ def train(
         for step, batch in enumerate(_loader(train_ds, batches, collate_fn, cfg.train.num_workers)):
             t0 = time.perf_counter()
             batch = batch.to(device) if device.type != "cpu" else batch
-            out = net(batch)
-            loss, parts = loss_fn(out, batch)
             where = (f"epoch {epoch + 1} of {n_epochs}, step {step + 1} of {len(batches)} in the epoch "
                      f"(global step {gstep + 1} of {total_steps})" + (f", rank {rank}" if world > 1 else ""))
-            _finite_or_raise(_all_ranks(loss.detach(), world), "loss", where, batch, last_path)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-            _finite_or_raise(_all_ranks(gnorm.detach(), world), "gradient norm", where, batch, last_path)
-            lr = float(sched.get_last_lr()[0])
-            opt.step()
-            sched.step()
+            st = train_step(net, batch, opt, sched, loss_fn, cfg.train.grad_clip, where=where,
+                            checkpoint=last_path, world=world)
             gstep += 1
             seen += len(batch)
-            losses.append(float(loss.detach()))
+            losses.append(st["loss"])
             sps = len(batch) / max(time.perf_counter() - t0, 1e-9)
             if gstep % log_every == 0:
-                row = {"epoch": epoch + 1, "step": gstep, "loss": losses[-1], "lr": lr,
-                       "grad_norm": float(gnorm), "samples_per_s": sps}
-                row.update({f"loss_{k}": float(v) for k, v in (parts or {}).items()})
+                row = {"epoch": epoch + 1, "step": gstep, "loss": st["loss"], "lr": st["lr"],
+                       "grad_norm": st["grad_norm"], "samples_per_s": sps}
+                row.update({f"loss_{k}": v for k, v in st["parts"].items()})
                 step_log.append(row)
+            lr = st["lr"]
             if bar is not None:
                 bar.set_postfix(loss=f"{losses[-1]:.3f}", lr=f"{lr:.2e}", sps=f"{sps:.0f}")
                 bar.update(1)

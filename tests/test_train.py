@@ -22,6 +22,7 @@ from pcm_lite.train import (
     set_rng_state,
     split_by_scenario,
     train,
+    train_step,
 )
 
 T, M = 60, 6
@@ -185,6 +186,21 @@ def test_non_finite_loss_stops_with_location(tmp_path):
     ckpt = torch.load(tmp_path / "nan" / "last.pt", weights_only=True)
     assert ckpt["epoch"] == 1
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values())
+
+
+def test_train_step_is_one_clipped_adamw_step_and_stops_on_nan():
+    torch.manual_seed(0)
+    model = TinyModel(dropout=0.0)
+    batch = fake_collate(fake_samples(2, 2))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    before = [p.detach().clone() for p in model.parameters()]
+    st = train_step(model, batch, opt, None, tiny_loss, grad_clip=1.0)
+    assert st["lr"] == pytest.approx(1e-2) and st["grad_norm"] > 0 and {"reg", "ce"} == set(st["parts"])
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    bad = TinyModel(nan_at_call=1)
+    with pytest.raises(NonFiniteLossError, match="here and now"):
+        train_step(bad, batch, torch.optim.AdamW(bad.parameters()), None, tiny_loss, 1.0,
+                   where="here and now")
 
 
 def test_same_seed_same_metrics_other_seed_differs(tmp_path):
