@@ -196,14 +196,15 @@ BASE_MD = md(r"""
 
 Two predictors with no parameters at all, read from the target's last observed state. **Constant velocity
 (CV)** drives straight on at the last velocity; **CTRV** (constant turn rate and velocity) also keeps the yaw
-rate, estimated from the last second of headings. Both have a closed form,
+rate, the least-squares slope of the last second of headings, bounded so that no car turns tighter than a 5 m
+radius (which shrinks it to 0 at walking speed, where headings are mostly jitter). Both have a closed form,
 $$\mathbf p(t) = \mathbf p_0 + v\,t\,\mathrm{sinc}\!\left(\tfrac{\omega t}{2}\right)
 \begin{bmatrix}\cos(\varphi_0 + \omega t/2)\\ \sin(\varphi_0 + \omega t/2)\end{bmatrix},$$
 which is a straight line for $\omega = 0$ (CV) and an arc of radius $v/\omega$ otherwise. Their six "modes"
-spread the speed (CV: $\times 1, 0.8, 1.2, 0.6, 1.4, 0.4$) or the yaw rate (CTRV: $\pm 0.08$ rad/s steps),
-with
-fixed probabilities (mode 0: 30 %). They are the yardstick a learned model must beat: no training, no map, and
-nothing city-specific, so they do not suffer from a domain gap.
+spread the speed (CV: $\times 1, 0.8, 1.2, 0.6, 1.4, 0.4$) or speed and yaw rate (CTRV: $\times 1, 0.8, 1.2$,
+then $\pm 0.08$ rad/s at $\times 1$, then $\times 0.6$), with the same fixed probabilities (mode 0: 30 %).
+They are the yardstick a learned model must beat: no training, no map, and nothing city-specific, so they do
+not suffer from a domain gap.
 """)
 
 BASE_SRC = source_cell("baselines.ctrv_positions")
@@ -308,12 +309,14 @@ print("unseen / in-domain - 1: " + ", ".join(f"{n} {100 * g:+.0f} %" for n, g in
 EVAL_SAYS = md(r"""
 **Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown; about
 6-15 s of training per model, depending on the machine's load) the unseen-city minFDE6 was 9.7 m for PCM-lite,
-17.4 m for Wayformer-lite, 8.6 m for constant velocity and 13.8 m for CTRV. So at this budget
-**constant velocity wins**; PCM-lite comes second and is far ahead of Wayformer-lite, whose learned queries
-start from nothing while PCM's ODE queries start as kinematically plausible arcs (see the wiggles in the
-figure below). CTRV loses to CV: it extrapolates a yaw rate estimated from one second of headings over six
-seconds, and an error $\delta\omega$ moves the end point by about $v\,\delta\omega\,t^2/2$ -- at 15 m/s, 0.05
-rad/s already gives 13 m.
+17.4 m for Wayformer-lite, 8.6 m for constant velocity and 9.7 m for CTRV. So at this budget
+**constant velocity wins**; CTRV and PCM-lite follow within 0.1 m of each other, far ahead of Wayformer-lite,
+whose learned queries start from nothing while PCM's ODE queries start as kinematically plausible arcs (see
+the wiggles in the figure below). CTRV beats CV on the winding cities (oldtown 7.0 vs 7.4 m, riverside 11.1
+vs 11.8 m) but loses on fast boulevard (10.9 vs 6.6 m): a yaw rate held for six seconds moves the end point
+by about $v\,\delta\omega\,t^2/2$ per error $\delta\omega$ -- at 15 m/s, 0.05 rad/s already gives 13 m --
+and, spending two modes on the turn, CTRV covers speed changes more coarsely than CV ($\times 0.6$-$1.2$
+vs $\times 0.4$-$1.4$).
 
 **The gap needs a reference.** The unseen cities are harder than gridtown for *every* method: boulevard is 70
 km/h, riverside winds. Constant velocity, which has nothing city-specific to lose, is +165 % worse there;
