@@ -51,7 +51,15 @@ class ModelConfig:
     ode_method: str = "rk4"  #: torchdiffeq method: "dopri5", "rk4" or "euler"
     ode_rtol: float = 1e-3  #: dopri5 relative tolerance
     ode_atol: float = 1e-4  #: dopri5 absolute tolerance
-    ode_step: float = 0.1  #: fixed step (s) for rk4 / euler
+    #: fixed step (s) for rk4 / euler. 0.5 s (12 RK4 steps, 49 evaluations with the cubic outputs) stays
+    #: within ~2 mm of RK4 at 0.1 s (240 evaluations) on trained lite weights; see pcm_lite/neural_ode.py
+    ode_step: float = 0.5
+    #: fixed-step outputs on the 0.1 s grid between the solver's steps: "cubic" (Hermite through the steps'
+    #: states and derivatives, O(step^4)) or "linear" (torchdiffeq's default; first order); see neural_ode.py
+    ode_interp: str = "cubic"
+    #: fixed-step rk4 / euler / midpoint: "native" (a plain-torch loop with torchdiffeq's update formulas,
+    #: ~0.5 ms less per rollout at batch 1) or "torchdiffeq" (odeint); dopri5 and the adjoint: always odeint
+    ode_backend: str = "native"
     ode_adjoint: bool = False  #: use torchdiffeq.odeint_adjoint for memory-light gradients
     max_yaw_rate: float = 1.0  #: rad/s bound on the learned theta-dot (tanh-scaled)
     max_accel: float = 6.0  #: m/s^2 bound on the learned v-dot (tanh-scaled)

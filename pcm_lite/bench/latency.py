@@ -11,19 +11,23 @@ noise from other processes on the same cores shows):
    paper <= 37 ms (the paper's own figure, Table V, measured on an RTX A5000 GPU - ours is a CPU).
 2. **ODE solvers**: for the same (untrained) weights, each method's function evaluations per rollout (NFE),
    the rollout's latency, the whole model's latency, and the largest position error against a tight reference
-   solve (dopri5, rtol = atol = 1e-7): dopri5 at the config's tolerances, rk4 and euler at the config's step,
-   and rk4 at 0.5 s (torchdiffeq interpolates the 0.1 s outputs linearly between its steps). NFE of an
-   adaptive solver depends on the learned vector field: trained weights can need more (or fewer) steps than
-   these random ones. The solver and loop tables use a fifth of the repeats (at least 3).
+   solve (dopri5, rtol = atol = 1e-7): dopri5 at the config's tolerances, rk4 at 0.1 s (every output a step),
+   rk4 at the config's step with its interpolation (lite: 0.5 s, cubic Hermite outputs, see
+   :mod:`pcm_lite.neural_ode`) on the native loop and on ``torchdiffeq.odeint`` ("tdeq"), rk4 at 0.5 s with
+   torchdiffeq's linear interpolation, and euler at 0.1 s.
+   NFE of an adaptive solver depends on the learned vector field: trained weights can need more (or fewer)
+   steps than these random ones. The solver and loop tables use a fifth of the repeats (at least 3).
 3. **Batched vs loop**: the m dynamics MLPs in one batched matmul vs the per-mode Python loop reference
    (:meth:`pcm_lite.neural_ode.NeuralODE.forward_loop`), same solver, same weights; the two are timed
    alternately, call by call, so that both see the same background load.
 
 Within each table the entries are timed round-robin, call by call, so that a change in background load
 hits all of them alike (relative numbers stay fair even on a busy machine; absolute ones do not). The
-1-minute load average is printed before and after, and the OpenMP wait policy: ``import pcm_lite`` sets
-``OMP_WAIT_POLICY=PASSIVE`` unless it is set already, which slows multi-threaded batch-1 inference (run
-``OMP_WAIT_POLICY=ACTIVE pcm-lite bench latency`` or ``--threads 1`` to compare). All numbers are
+models table does so per size: a paper-size call between two lite calls pushes the lite weights out of the
+CPU caches (measured: PCM lite 4.7 ms interleaved with PCM paper vs 4.1 ms alone), which is not the
+warmed-up latency this bench reports. The
+1-minute load average is printed before and after, and the OpenMP wait policy (``OMP_WAIT_POLICY``, unset by
+default; ``PASSIVE`` slows multi-threaded batch-1 inference, compare with ``--threads 1``). All numbers are
 wall-clock on whatever machine runs it; they are printed, never asserted.
 """
 
@@ -42,9 +46,10 @@ from pcm_lite.model import PCM, build_model, count_parameters
 from pcm_lite.testing import random_batch
 
 GOALS_MS: dict[str, float] = {"lite": 5.0, "paper": 37.0}  #: PCM latency goals at batch 1 (see module doc)
-#: (method, fixed step in s or None for the config's) compared in the ODE table
-METHODS: tuple[tuple[str, float | None], ...] = (
-    ("dopri5", None), ("rk4", None), ("euler", None), ("rk4", 0.5),
+#: (method, fixed step in s, interpolation, backend; None = the config's) compared in the ODE table
+METHODS: tuple[tuple[str, float | None, str | None, str | None], ...] = (
+    ("dopri5", None, None, None), ("rk4", 0.1, None, None), ("rk4", None, None, None),
+    ("rk4", None, None, "torchdiffeq"), ("rk4", 0.5, "linear", "torchdiffeq"), ("euler", 0.1, None, None),
 )
 
 
@@ -85,9 +90,13 @@ def _load_warning() -> float | None:
     return load
 
 
-def _with_method(model: PCM, method: str, step: float | None = None) -> PCM:
-    """The same weights with another ODE solver (and fixed step)."""
-    over = {"ode_method": method} if step is None else {"ode_method": method, "ode_step": step}
+def _with_method(model: PCM, method: str, step: float | None = None, interp: str | None = None,
+                 backend: str | None = None) -> PCM:
+    """The same weights with another ODE solver (and fixed step, interpolation, backend)."""
+    over = {"ode_method": method}
+    for key, value in (("ode_step", step), ("ode_interp", interp), ("ode_backend", backend)):
+        if value is not None:
+            over[key] = value
     other = PCM(dataclasses.replace(model.cfg, **over), model.embed.agents.history_steps,
                 model.decoder.future_steps)
     other.load_state_dict(model.state_dict())
@@ -97,26 +106,38 @@ def _with_method(model: PCM, method: str, step: float | None = None) -> PCM:
 def _solver_label(cfg) -> str:
     if cfg.ode_method == "dopri5":
         return f"dopri5 rtol={cfg.ode_rtol:g} atol={cfg.ode_atol:g}"
-    return f"{cfg.ode_method} dt={cfg.ode_step:g} s"
+    backend = "tdeq" if cfg.ode_backend == "torchdiffeq" or cfg.ode_adjoint else "native"
+    if abs(cfg.ode_step - 0.1) < 1e-9:  # every output time is a step: no interpolation
+        return f"{cfg.ode_method} dt={cfg.ode_step:g} s, {backend}"
+    return f"{cfg.ode_method} dt={cfg.ode_step:g} s {cfg.ode_interp}, {backend}"
 
 
 def _bench_models(presets: dict[str, Config], repeats: int, warmup: int) -> dict:
     from pcm_lite.baselines import CTRV, ConstantVelocity
 
-    entries = []  # (label, model, batch, goal)
+    groups = []  # per size: [(label, model, batch, goal)]
     for size, cfg in presets.items():
         batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
+        group = []
         for name in ("pcm", "wayformer"):
             torch.manual_seed(0)
             label = f"PCM {size}" if name == "pcm" else f"Wayformer-lite {size}"
             goal = GOALS_MS[size] if name == "pcm" else None
-            entries.append((label, build_model(name, cfg).eval(), batch, goal))
-    batch = random_batch(presets["lite"].features, 1, torch.Generator().manual_seed(0))
-    entries += [("ConstantVelocity", ConstantVelocity(), batch, None), ("CTRV", CTRV(), batch, None)]
-    with torch.inference_mode():  # round-robin: every model sees the same background load
-        stats = time_calls([lambda m=m, b=b: m(b) for _, m, b, _ in entries], repeats, warmup)
+            group.append((label, build_model(name, cfg).eval(), batch, goal))
+        if size == "lite":
+            group += [("ConstantVelocity", ConstantVelocity(), batch, None), ("CTRV", CTRV(), batch, None)]
+        groups.append(group)
     rows = {}
-    for (label, model, _, goal), st in zip(entries, stats):
+    for group in groups:  # round-robin within a size: the same background load, caches warm for that size
+        with torch.inference_mode():
+            stats = time_calls([lambda m=m, b=b: m(b) for _, m, b, _ in group], repeats, warmup)
+        rows.update(_model_rows(group, stats))
+    return rows
+
+
+def _model_rows(group: list, stats: list[dict]) -> dict:
+    rows = {}
+    for (label, model, _, goal), st in zip(group, stats):
         ode = model.decoder.ode if isinstance(model, PCM) else None
         rows[label] = dict(st, params=count_parameters(model), nfe=ode.nfe if ode is not None else 0,
                            solver=_solver_label(model.cfg) if ode is not None else "-", goal_ms=goal)
@@ -131,7 +152,7 @@ def _bench_solvers(presets: dict[str, Config], repeats: int, warmup: int) -> dic
         batch = random_batch(cfg.features, 1, torch.Generator().manual_seed(0))
         ref_ode = _with_method(base, "dopri5").decoder.ode
         ref_ode.cfg = dataclasses.replace(ref_ode.cfg, ode_rtol=1e-7, ode_atol=1e-7)
-        models = [_with_method(base, method, step) for method, step in METHODS]
+        models = [_with_method(base, *entry) for entry in METHODS]
         with torch.inference_mode():
             ref = ref_ode(batch.state0)
             roll_fns = [lambda o=m.decoder.ode, s=batch.state0: o(s) for m in models]
@@ -156,9 +177,12 @@ def _bench_loop(presets: dict[str, Config], repeats: int, warmup: int) -> dict:
         with torch.inference_mode():
             fns = [lambda o=ode, s=s0: o(s), lambda o=ode, s=s0: o.forward_loop(s)]
             batched, loop = (r["median_ms"] for r in time_calls(fns, repeats, warmup))
-            same = bool(torch.allclose(ode(s0), ode.forward_loop(s0), atol=1e-4))
+            # the fast field folds the input scales into the weights: float round-off (~1e-6) only, which
+            # an adaptive solver's step control can grow to ~1e-4 m; 1 mm is the bar for 'the same'
+            diff = float((ode(s0) - ode.forward_loop(s0)).abs().max())
+            same = diff < 1e-3
         out[size] = {"solver": _solver_label(cfg.model), "batched_ms": batched, "loop_ms": loop,
-                     "speedup": loop / batched, "same_result": same}
+                     "speedup": loop / batched, "same_result": same, "max_diff": diff}
     return out
 
 
@@ -203,8 +227,9 @@ def run(args) -> dict:
     loop = _bench_loop(presets, max(3, repeats // 5), warmup)
     print(f"\n{'batched modes vs loop':<22}  {'solver':<31}{'batched ms':>11}{'loop ms':>9}{'speed-up':>10}")
     for size, r in loop.items():
+        differ = "" if r["same_result"] else f"  (results differ by {r['max_diff']:.2g} m!)"
         print(f"{size:<22}  {r['solver']:<31}{r['batched_ms']:>11.2f}{r['loop_ms']:>9.2f}"
-              f"{r['speedup']:>9.2f}x" + ("" if r["same_result"] else "  (results differ!)"))
+              f"{r['speedup']:>9.2f}x" + differ)
     load1 = _load_warning()
     return {"threads": threads, "omp_wait_policy": policy, "repeats": repeats, "models": models,
             "solvers": solvers, "batched_vs_loop": loop, "load_avg_1min": [load0, load1]}
