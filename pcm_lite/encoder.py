@@ -37,6 +37,13 @@ Decisions where the paper is silent (quoted in notebook 05):
 * **C.** ``num_latents`` learned latent vectors (the paper's "spatial" size of C) of width d;
   1 cross-attention layer from the latents to the tokens, then 2 self-attention layers over the latents
   (pre-LayerNorm, feed-forward of width ``ff_mult * d``, residuals), then a final LayerNorm.
+* **Latents at unit scale.** The latent array starts as N(0, 1) samples (as in lucidrains'
+  perceiver-pytorch; DeepMind's Perceiver IO uses 0.02). The pre-LayerNorm makes the cross-attention's
+  *queries* the same for any scale, but the residual ``x + Attn(...)`` is not: with 0.02 latents (row norm
+  ~0.16) every latent receives nearly the same pooled token average (norm ~2), so the 32 rows of C came out
+  within ~6 % of their mean, the decoder's keys were nearly equal and Eq. (4) reduced to mean-pooling (its
+  attention within ~2 % of uniform), and a few hundred AdamW steps did not change that. At unit scale each row
+  of C keeps its latent's identity next to the scene content it read.
 """
 
 from __future__ import annotations
@@ -248,7 +255,7 @@ class PerceiverEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         d = cfg.d
-        self.latents = nn.Parameter(torch.randn(cfg.num_latents, d) * 0.02)  # learned latent array
+        self.latents = nn.Parameter(torch.randn(cfg.num_latents, d))  # learned latent array, unit scale
         self.modality = nn.Parameter(torch.randn(2, d) * 0.02)  # 0: agent token, 1: map token
         self.cross = nn.ModuleList(
             AttentionBlock(d, cfg.num_heads, cfg.ff_mult, cfg.dropout, cross=True)

@@ -112,3 +112,16 @@ def test_gradients_reach_embeddings():
     for name, p in [*emb.named_parameters(), *enc.named_parameters()]:
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
     assert emb.agents.mlp[0].weight.grad.abs().sum() > 0 and emb.map.point.weight.grad.abs().sum() > 0
+
+
+def test_context_rows_keep_their_latent_identity():
+    """Regression test for latent collapse: with latents at scale 0.02 the 32 rows of C were within ~6 % of
+    their mean (the pooled token average added by the first cross-attention dominated); at unit scale they
+    differ, and C still depends on the scene."""
+    cfg = lite()
+    b = random_batch(cfg.features, 4, torch.Generator().manual_seed(7))
+    _, enc, _, (C, _) = _encode(cfg, b)
+    spread = (C - C.mean(1, keepdim=True)).flatten(1).norm(dim=-1) / C.flatten(1).norm(dim=-1)  # (B,)
+    assert spread.min() > 0.5, spread
+    assert (C[0] - C[1]).norm() > 0.01 * C[0].norm()  # two scenes, two contexts (measured ~4 %)
+    assert enc.latents.std() > 0.5  # the init itself

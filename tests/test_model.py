@@ -194,3 +194,15 @@ def test_build_model_names_and_switches():
         build_model("nope", cfg)
     with pytest.raises(ValueError, match="ModelConfig.k"):
         PCM(cfg.replace(k=2.0).model)
+
+
+def test_decoder_cross_attention_is_not_uniform_at_init():
+    """The modes' attention over the rows of C (Eq. 4) must be able to select latents: before the unit-scale
+    latent init it stayed within ~2 % of uniform (mean |N A - 1| ~ 0.018), i.e. mean-pooling."""
+    cfg = lite()
+    model = PCM(cfg.model).eval()
+    with torch.no_grad():
+        a = model(_batch(cfg, B=4, seed=2), return_attn=True)["attn"]["dec_cross"]
+    N = cfg.model.num_latents
+    for x in a:
+        assert float((x * N - 1).abs().mean()) > 0.1
