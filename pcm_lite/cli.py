@@ -26,7 +26,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """Build the argument parser (only importing ``only``'s module when given)."""
     parser = argparse.ArgumentParser(
         prog="pcm-lite",
-        description="pcm-lite: the Physics-guided Causal Model course at laptop scale (one sub-command per job).",
+        description="pcm-lite: the PCM course at laptop scale (one sub-command per job).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod_name, help_text) in COMMANDS.items():
