@@ -51,7 +51,9 @@ from torchdiffeq import odeint_adjoint
 
 # module-level names that the package code shown below uses (cells marked `# pcm_lite:` run as in the package)
 from pcm_lite.kinematics import _STEPS, VectorField, _check_state
-from pcm_lite.neural_ode import POS_SCALE, SPEED_SCALE, _ModeField
+from pcm_lite.neural_ode import (_FIXED_STEP, _NATIVE, POS_SCALE, SPEED_SCALE, SolverWeights, _FoldedField,
+                                 _ModeField, native_steps)
+from torch import nn
 from pcm_lite.neural_ode import NeuralODE
 from pcm_lite.utils import check_close, seed_everything, set_threads
 """)
@@ -294,8 +296,8 @@ for (name, rows), marker in zip(results.items(), "o^s"):
     ax.loglog(nfe, err, marker + "-", label=name)
 ax.annotate("rtol = atol = 1e-2", results["dopri5"][0], textcoords="offset points", xytext=(5, 5), fontsize=8)
 ax.annotate("1e-9", results["dopri5"][-1], textcoords="offset points", xytext=(5, 5), fontsize=8)
-ax.axvline(4 * 60, color="0.6", ls=":", lw=1)
-ax.text(4 * 60 * 1.05, 1e-10, "rk4, dt = 0.1 s\n(lite preset)", fontsize=8, color="0.4")
+ax.axvline(4 * 12, color="0.6", ls=":", lw=1)
+ax.text(4 * 12 * 1.05, 1e-10, "rk4, dt = 0.5 s\n(lite preset)", fontsize=8, color="0.4")
 ax.set_xlabel("function evaluations (nfe)")
 ax.set_ylabel("end-point error at t = 6 s (m)")
 ax.set_title(f"circle of radius {R:.0f} m: error vs cost")
@@ -309,9 +311,9 @@ NFE_MD2 = md(r"""
 **Reading the plot.** On a log-log plot a method of order $p$ is a line of slope $-p$: doubling the nfe halves
 Euler's error and divides RK4's by 16. The check below fits those slopes. Three things to take away:
 
-* with the lite preset's choice, RK4 at $\Delta t$ = 0.1 s (240 nfe for 6 s), the integration error on this
-  circle is about $10^{-7}$ m -- the model's error will come from the learned controls, not the solver. Euler at
-  the same step is off by about 1 m;
+* with the lite preset's choice, RK4 at $\Delta t$ = 0.5 s (48 nfe for 6 s), the integration error on this
+  circle is about $5\cdot10^{-5}$ m, and about $10^{-7}$ m at 0.1 s (240 nfe) -- the model's error will come
+  from the learned controls, not the solver. Euler at 0.1 s is off by about 1 m;
 * dopri5's tolerance is a *local, per-step* target, so the final error is not the tolerance. At loose
   tolerances it is no better per nfe than RK4; at tight ones its 5th order wins. With the paper preset's
   tolerances (`rtol` = 1e-3, `atol` = 1e-4) it needs 32 evaluations here and ends about 7 cm off: cheap, and
@@ -385,12 +387,21 @@ SRC_BMLP = source_cell("neural_ode.BatchedMLP.forward")
 SRC_FIELD_I = source_cell("neural_ode._ModeField.forward")
 
 S4_SOLVE_MD = md(r"""
-`NeuralODE.forward` expands $\mathbf{s}(t_H)$ to the $m$ modes, solves Eq. (2) for all of them in **one**
-`odeint` call on the grid $t = 0, 0.1, \dots, 6$ s (the state tensor is $(B, m, 4)$; the solver does not care),
-counts the evaluations, and returns the rollout without $t = 0$:
+`NeuralODE.forward` expands $\mathbf{s}(t_H)$ to the $m$ modes, solves Eq. (2) for all of them at once (state
+$(m, B, 4)$; the solver does not care), counts the evaluations, and returns the rollout at $t = 0.1, \dots, 6$ s.
+At batch 1 every tiny tensor operation costs microseconds, so the solver does not call the readable
+`ModeDynamics.forward` above: `ModeDynamics.solver_weights` folds the input scaling into the first layer once per
+solve, and `ModeDynamics.field` computes the same $\Phi$ with about 16 operations, $\sin\theta, \cos\theta$ only
+once. `_solve` steps RK4 every `ode_step` = **0.5 s** in the lite preset (12 steps, 48 evaluations instead of
+240) and fills in the 0.1 s outputs by **cubic Hermite interpolation** through each step's state and derivative
+(`ode_interp = "cubic"`, error $O(\Delta t^4)$ like RK4's; within 2 mm of RK4 at 0.1 s on trained weights). The
+fixed-step loop is plain torch (`native_steps`, torchdiffeq's update formulas); `ode_backend = "torchdiffeq"`
+runs `odeint` instead, and dopri5 always does:
 """)
 
 SRC_NODE = source_cell("neural_ode.NeuralODE.forward")
+SRC_FAST = source_cell("neural_ode.ModeDynamics.field")
+SRC_SOLVE = source_cell("neural_ode.NeuralODE._solve")
 
 # ---------------------------------------------------------------------------------------------------------------
 S5_MD = md(r"""
@@ -401,18 +412,18 @@ notebook 06 shows that winner-takes-all training would let one mode win everythi
 with small weights and per-mode biases: before training, mode $i$ turns at
 $\dot\theta_i = 0.25\,\dot\theta_{max} \cdot \mathrm{linspace}(-1, 1, m)_i$ and accelerates at
 $\pm 0.1\,a_{max}$ (alternating) -- a fan of arcs. Below: the lite preset's `NeuralODE` ($m$ = 6, width 64, RK4
-with $\Delta t$ = 0.1 s), untrained, from two initial states.
+with $\Delta t$ = 0.5 s, cubic outputs every 0.1 s), untrained, from two initial states.
 """)
 
 FAN = code(r"""
-cfg = ModelConfig()  # the lite preset: m = 6, ode_hidden = 64, ode_layers = 3, rk4 with ode_step = 0.1 s
+cfg = ModelConfig()  # the lite preset: m = 6, ode_hidden = 64, ode_layers = 3, rk4 with ode_step = 0.5 s
 torch.manual_seed(SEED)
 node = NeuralODE(cfg)
 state0 = torch.tensor([[0.0, 0.0, 0.0, 10.0], [0.0, 0.0, 0.0, 4.0]])  # (B=2, 4): 10 m/s and 4 m/s
 with torch.no_grad():
     fan = node(state0)  # (B, m, T, 4) = (2, 6, 60, 4)
     yaw0, acc0 = node.dynamics(state0[:, None].expand(-1, cfg.num_modes, -1))  # (B, m) each, at t_H
-print(f"rollout {tuple(fan.shape)} with {node.nfe} field evaluations (60 RK4 steps x 4)")
+print(f"rollout {tuple(fan.shape)} with {node.nfe} field evaluations (12 RK4 steps x 4, +1 for the cubic outputs)")
 print("initial yaw rate per mode (rad/s):", np.round(yaw0[0].numpy(), 3))
 print("initial accel per mode (m/s^2):  ", np.round(acc0[0].numpy(), 3))
 
@@ -447,7 +458,7 @@ with torch.no_grad():
     out_loop = node.forward_loop(state0_batch)  # the same weights, a Python loop over the 6 MLPs
     ms_batched = best_time(lambda: node(state0_batch))
     ms_loop = best_time(lambda: node.forward_loop(state0_batch))
-print(f"batched {ms_batched:.0f} ms, loop over modes {ms_loop:.0f} ms for B = 32, m = 6, 240 evaluations "
+print(f"batched {ms_batched:.0f} ms, loop over modes {ms_loop:.0f} ms for B = 32, m = 6, {node.nfe} evaluations "
       f"(ratio {ms_loop / ms_batched:.1f}x)")
 
 node_dopri = NeuralODE(ModelConfig(ode_method="dopri5"))  # the paper's solver, rtol 1e-3, atol 1e-4
@@ -813,7 +824,7 @@ def build():
         S1_MD, SHOW_GEOMETRY, SRC_FIELD, SRC_STEER, FIELD_DEMO_MD, FIELD_DEMO, FIELD_CHECK,
         S2_MD, SRC_EULER, SRC_RK4, SRC_ROLLOUT, CIRCLE_MD, CIRCLE, CIRCLE_CHECK,
         S3_MD, NFE, NFE_MD2, NFE_CHECK,
-        S4_MD, SRC_FEATURES, SRC_DYN, SRC_BMLP, SRC_FIELD_I, S4_SOLVE_MD, SRC_NODE,
+        S4_MD, SRC_FEATURES, SRC_DYN, SRC_BMLP, SRC_FIELD_I, S4_SOLVE_MD, SRC_NODE, SRC_FAST, SRC_SOLVE,
         S5_MD, FAN, BATCHED, BATCHED_CHECK,
         S6_MD, DATA, FIT, FIT_PLOT, FIT_CHECK, FIT_MD2,
         EX_MD, *EX1, *EX2, *EX3,
