@@ -408,10 +408,11 @@ plt.show()
 CK_NOTE = md(r"""
 **What we measured** (default parameters, untrained weights, one noise draw per $k$; your printout has the
 numbers of your run). At $k = 1$ nothing changes. At $k = 0.5$ the mean cosine similarity between matching latents of
-$\mathbf{C}$ and $\tilde{\mathbf{C}}$ is about 0.80 and the relative distance about 0.64; at $k = 0$ (the whole map
-embedding is noise, only $\mathbf{Z}_X$ intact) the cosine drops to about 0.50. $\mathcal{L}_{do}$ of the untrained
-direct decoder falls from about 134 m² at $k = 0$ to 0 at $k = 1$, not quite monotonically (one draw per $k$; 59 at
-$k = 0.375$ against 69 at $0.5$). The right panel shows that the intervention disturbs **every** dim of
+$\mathbf{C}$ and $\tilde{\mathbf{C}}$ is about 0.98 and the relative distance about 0.20; at $k = 0$ (the whole map
+embedding is noise, only $\mathbf{Z}_X$ intact) the cosine drops only to about 0.97 (distance 0.23): most of each row
+of $\mathbf{C}$ is its learned latent, which starts at unit scale (notebook 05) and which no intervention touches.
+$\mathcal{L}_{do}$ of the untrained direct decoder falls from about 15 m² at $k = 0$ to 0 at $k = 1$, not quite
+monotonically (one draw per $k$; 11.3 at $k = 0.375$ against 14.1 at $0.5$). The right panel shows that the intervention disturbs **every** dim of
 $\mathbf{C}$, not an "invariant half": attention and feed-forward layers mix the dims of $\mathbf{Z}_M$. What training
 with $\mathcal{L}_{do}$ has to achieve is therefore a decoder (and encoder) whose *prediction* no longer reacts to
 how $\tilde{\mathbf{C}}$ differs from $\mathbf{C}$.

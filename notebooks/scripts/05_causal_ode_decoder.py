@@ -344,7 +344,7 @@ Which context latents does each mode read, and how do the modes look at each oth
 last decoder layer's cross-attention (6 modes × $N_\ell$ latents) and the modes' self-attention (6 × 6), averaged
 over heads — first for the untrained lite PCM, then after `TRAIN_STEPS` AdamW steps on `TRAIN_SAMPLES` samples of the
 bundled city (the full objective, Eq. 7, with both branches). To keep it in seconds on 2 cores the quick run uses the
-**euler** solver (`ode_method="euler"`, 60 vector-field evaluations instead of rk4's 240; notebook 02 compares
+**euler** solver (`ode_method="euler"`, 13 vector-field evaluations instead of rk4's 49; notebook 02 compares
 solvers); everything else is the lite preset. A few dozen steps do not make a good predictor (notebook 07 trains
 properly); the point is to see whether and how the maps change.
 """)
@@ -442,22 +442,27 @@ if history:
 
 ATT_NOTE = md(r"""
 **What the run shows** (default parameters; the printout has your numbers). The loss falls (in our run from about
-10 460 to 366 in 25 steps — mostly the Gaussian NLL of untrained modes far from the truth) and $\mathcal{L}_{do}$ grows
+10 000 to 370 in 25 steps — mostly the Gaussian NLL of untrained modes far from the truth) and $\mathcal{L}_{do}$ grows
 from exactly 0 (the residual decoder starts at the rollout, notebook 04) to about $7\cdot10^{-4}$ m². The attention
-maps, however, are **flat**, before and after: every mode spreads its attention uniformly over the 32 latents (the
-largest deviation from $1/32$ is $6\cdot10^{-4}$ untrained and $9\cdot10^{-5}$ after the quick run), and the modes
-attend to each other almost uniformly (row entropy 1.791 against 1.792 for uniform).
+maps are close to uniform, but not flat: the largest deviation from $1/32$ is $1.0\cdot10^{-2}$ untrained and
+$8\cdot10^{-3}$ after the quick run (about a third of the uniform weight; row entropy 3.456 against 3.466 for
+uniform), and the modes attend to each other almost uniformly (row entropy 1.790 against 1.792).
 
-The reason is upstream, in the encoder: the 32 rows of $\mathbf{C}$ are nearly identical — their spread around
-their mean is 6 % of $\lVert\mathbf{C}\rVert$ untrained and 0.7 % after the quick run. The Perceiver's learned
-latents start small (scale 0.02) and the first cross-attention adds almost the same average of the tokens to each
-of them, so they start out nearly equal; in a separate 150-step trial on the same city (not part of this notebook)
-the spread stayed at 0.5 %, and with `FULL=True` (250 steps) it was 1.7 % — the cross-attention still within
-0.2 % of uniform, while the modes' self-attention began to differ from uniform (row entropy 1.759). With equal keys, Eq. (4) can only average: this decoder reads $\mathbf{C}$ as one
-pooled vector. Whether longer training breaks the symmetry is worth checking in notebook 07. And a lesson for any
-attention map: with an automatic colour scale, a map that differs from uniform by 0.1 % looks just as structured as a
-sharp one — read the scale (the plots above use a fixed one, $0$ to $4\times$ uniform).
+A mode can only prefer some latents if their keys differ, i.e. if the rows of $\mathbf{C}$ differ: here their spread
+around their mean is 94 % of $\lVert\mathbf{C}\rVert$ untrained and 42 % after the quick run (its high learning rate
+grows the part that all latents share). That needs the Perceiver's learned latents to start at **unit scale**. An
+earlier version of `pcm_lite` started them at 0.02 (as DeepMind's Perceiver IO does): the pre-LayerNorm hides the
+scale from the cross-attention's queries, but not from its residual, so every latent (norm ≈ 0.16) received almost
+the same average of the tokens (norm ≈ 2). The rows of $\mathbf{C}$ were then within 6 % of their mean untrained
+and 0.7 % after this quick run, and this decoder's attention stayed within 0.1 % of uniform: Eq. (4) reduced to
+mean-pooling $\mathbf{C}$. In a 200-step `pcm_lite.train` run on gridtown (not part of this notebook) the unit-scale
+latents kept the decoder's attention about 30 % (mean $|N_\ell A - 1|$) from uniform, against 2–3 % with the small
+ones, while the test minADE6 / minFDE6 at that budget were the same (1.25 / 3.16 m against 1.24 / 3.21 m): whether
+the modes learn to read different latents is worth checking after longer training in notebook 07. And a lesson for
+any attention map: with an automatic colour scale, a map that differs from uniform by 0.1 % looks just as structured
+as a sharp one — read the scale (the plots above use a fixed one, $0$ to $4\times$ uniform).
 """)
+
 
 # ------------------------------------------------------------------------------------------------ exercises
 EX_MD = md(r"""
@@ -578,8 +583,9 @@ SUMMARY = md(r"""
   $\rho = 0.5\tanh(\cdot)$.
 - **`model.PCM`** assembles notebooks 02–05; `use_ode` / `use_disentangle` give the ablations; `wayformer_lite` is
   the learned-query baseline. Sizes: 304,121 parameters (lite), 10,147,033 (paper). The decoder attention maps
-  of the untrained and the briefly trained lite model are flat, because the rows of $\mathbf{C}$ are nearly identical
-  (spread 6 % → 0.7 %).
+  of the untrained and the briefly trained lite model are close to uniform but not flat; they can differ only because
+  the rows of $\mathbf{C}$ do (unit-scale latents; at scale 0.02 the rows were nearly identical, spread 6 % → 0.7 %,
+  and Eq. (4) was mean-pooling).
 
 **Next.** Notebook 06 scores `traj` and `logits` with the GMM loss (Eq. 6) and adds $\mathcal{L}_{do}$ (Eq. 7);
 notebook 07 trains the model properly.

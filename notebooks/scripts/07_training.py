@@ -156,8 +156,8 @@ MODEL_SAYS = md(r"""
 The lite model has about 0.3 M parameters, the paper's about 10 M -- some 33 times more, most of it in the 8
 decoder layers of width 240. Wayformer-lite has learned queries instead of ODE rollouts and no intervention
 branch; the ODE MLPs themselves are small (28 k parameters at lite size). What makes PCM slower to train is
-not its size but the 60 RK4 steps (240 evaluations of the ODE MLPs) it takes for every rollout, forward and
-back.
+not its size but the 12 RK4 steps of 0.5 s (49 evaluations of the ODE MLPs, cubic outputs every 0.1 s) it takes
+for every rollout, forward and back.
 """)
 
 # ---------------------------------------------------------------------------------------------------------
@@ -364,9 +364,9 @@ print(f"best epoch {best['epoch']}: validation minADE6 {best['val_minADE6']:.2f}
 TRAIN_SAYS = md(r"""
 **What you should see** (default parameters: 3 epochs of 5 steps, a few seconds per epoch): the progress bar
 shows the loss, the learning rate and the samples per second; after each epoch one line with the training loss
-and the validation metrics. In our run the mean training loss fell from 2306 (epoch 1) to 380 and 227, the
-validation brier-minFDE from 7.13 to 4.27 (epoch 2) and back up to 4.55 (epoch 3), minFDE6 from 6.4 m to 3.6 m
-and 3.9 m; `best.pt` is therefore epoch 2. With 33 validation samples from two scenes such a wiggle is noise.
+and the validation metrics. In our run the mean training loss fell from 2171 (epoch 1) to 412 and 236, the
+validation brier-minFDE from 7.81 to 4.62 and 4.52, minFDE6 from 7.1 m to 3.9 m and 3.8 m; `best.pt` is therefore
+epoch 3. With 33 validation samples from two scenes the small last step is within the noise.
 This is a model trained for seconds on 72 samples: it has learned the scale of the motion, not the roads;
 notebook 08 compares it with constant velocity. `FULL = True` or `pcm-lite reproduce` train longer.
 """)

@@ -308,9 +308,9 @@ print("unseen / in-domain - 1: " + ", ".join(f"{n} {100 * g:+.0f} %" for n, g in
 
 EVAL_SAYS = md(r"""
 **Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown; about
-6-15 s of training per model, depending on the machine's load) the unseen-city minFDE6 was 9.7 m for PCM-lite,
-17.4 m for Wayformer-lite, 8.6 m for constant velocity and 9.7 m for CTRV. So at this budget
-**constant velocity wins**; CTRV and PCM-lite follow within 0.1 m of each other, far ahead of Wayformer-lite,
+6-15 s of training per model, depending on the machine's load) the unseen-city minFDE6 was 10.1 m for PCM-lite,
+16.1 m for Wayformer-lite, 8.6 m for constant velocity and 9.7 m for CTRV. So at this budget
+**constant velocity wins**; CTRV and PCM-lite follow within 0.4 m of each other, far ahead of Wayformer-lite,
 whose learned queries start from nothing while PCM's ODE queries start as kinematically plausible arcs (see
 the wiggles in the figure below). CTRV beats CV on the winding cities (oldtown 7.0 vs 7.4 m, riverside 11.1
 vs 11.8 m) but loses on fast boulevard (10.9 vs 6.6 m): a yaw rate held for six seconds moves the end point
@@ -320,13 +320,13 @@ vs $\times 0.4$-$1.4$).
 
 **The gap needs a reference.** The unseen cities are harder than gridtown for *every* method: boulevard is 70
 km/h, riverside winds. Constant velocity, which has nothing city-specific to lose, is +165 % worse there;
-PCM-lite +99 %, Wayformer-lite +18 % (from a bad in-domain start). So compare a learned model's gap with the
+PCM-lite +109 %, Wayformer-lite +20 % (from a bad in-domain start). So compare a learned model's gap with the
 physics baseline's gap, not with zero.
 
 More training is not automatically enough. With `FULL = True` (the whole source split: 232 training samples,
-10 epochs, 80 steps, about a minute) our run gave PCM-lite 9.8 m and Wayformer-lite 17.3 m on the unseen
-cities -- PCM-lite's training loss fell further (to 121, from 227 in the default run), its unseen-city error
-did not, and constant velocity still wins. The paper's claim is PCM < Wayformer on unseen domains (Table I:
+10 epochs, 80 steps, about a minute) our run gave PCM-lite 9.8 m and Wayformer-lite 17.2 m on the unseen
+cities -- PCM-lite's training loss fell much further (to 113, from 236 in the default run), its unseen-city
+error only a little (10.1 -> 9.8 m), and constant velocity still wins. The paper's claim is PCM < Wayformer on unseen domains (Table I:
 minFDE6 2.205 vs 2.621 m) after 100 epochs on tens of thousands of scenes; `pcm-lite reproduce` trains larger
 runs with 3 seeds -- check the claim on its `SUMMARY.md` rather than on a one-minute model.
 """)
