@@ -423,7 +423,8 @@ state0 = torch.tensor([[0.0, 0.0, 0.0, 10.0], [0.0, 0.0, 0.0, 4.0]])  # (B=2, 4)
 with torch.no_grad():
     fan = node(state0)  # (B, m, T, 4) = (2, 6, 60, 4)
     yaw0, acc0 = node.dynamics(state0[:, None].expand(-1, cfg.num_modes, -1))  # (B, m) each, at t_H
-print(f"rollout {tuple(fan.shape)} with {node.nfe} field evaluations (12 RK4 steps x 4, +1 for the cubic outputs)")
+print(f"rollout {tuple(fan.shape)} with {node.nfe} field evaluations",
+      "(12 RK4 steps x 4, +1 for the cubic outputs)")
 print("initial yaw rate per mode (rad/s):", np.round(yaw0[0].numpy(), 3))
 print("initial accel per mode (m/s^2):  ", np.round(acc0[0].numpy(), 3))
 
@@ -458,7 +459,8 @@ with torch.no_grad():
     out_loop = node.forward_loop(state0_batch)  # the same weights, a Python loop over the 6 MLPs
     ms_batched = best_time(lambda: node(state0_batch))
     ms_loop = best_time(lambda: node.forward_loop(state0_batch))
-print(f"batched {ms_batched:.0f} ms, loop over modes {ms_loop:.0f} ms for B = 32, m = 6, {node.nfe} evaluations "
+print(f"batched {ms_batched:.0f} ms, loop over modes {ms_loop:.0f} ms for B = 32, m = 6,",
+      f"{node.nfe} evaluations "
       f"(ratio {ms_loop / ms_batched:.1f}x)")
 
 node_dopri = NeuralODE(ModelConfig(ode_method="dopri5"))  # the paper's solver, rtol 1e-3, atol 1e-4
