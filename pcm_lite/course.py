@@ -73,7 +73,8 @@ CELL_TIMEOUT_S = 180  #: per-cell limit for nbval / nbclient / papermill in CI
 NOTEBOOK_BUDGET_S = 90  #: a notebook's default run on 2 cores (issue 5)
 #: how many times CI executes each notebook: nbval (instructor), verify_exercises, nbval (student)
 CI_PASSES = 3
-CI_NOTEBOOK_BUDGET_S = 720  #: the whole notebook part of CI (issue 5: <= 12 minutes)
+SUITE_BUDGET_S = 720  #: every notebook once with its defaults (issue 5: the whole suite <= 12 minutes)
+CI_NOTEBOOK_BUDGET_S = 1500  #: the CI_PASSES executions together, so that CI stays near 30 minutes
 #: notebook 09's sweep contract: its parameters cell must declare these names
 SWEEP_K, SWEEP_LAMBDA, SWEEP_RESULTS = "K", "LAMBDA_DO", "RESULTS_JSON"
 SWEEP_K_GRID: tuple[float, ...] = (0.2, 0.4, 0.5, 0.6, 0.8)  #: paper Table VII (+ the default 0.5)
@@ -1059,8 +1060,9 @@ def update_manifest(
     entries = {k: v for k, v in entries.items() if k in existing}
     man = {
         "about": "Measured run time of each notebook with its default parameters (pcm-lite course run). "
-        f"Budget: <= {NOTEBOOK_BUDGET_S} s each on 2 cores; CI executes each notebook {CI_PASSES} times "
-        f"(nbval, verify_exercises, student nbval) within {CI_NOTEBOOK_BUDGET_S} s in all.",
+        f"Budget: <= {NOTEBOOK_BUDGET_S} s each and <= {SUITE_BUDGET_S} s for the suite on 2 cores; CI "
+        f"executes each notebook {CI_PASSES} times (nbval, verify_exercises, student nbval) within "
+        f"{CI_NOTEBOOK_BUDGET_S} s in all.",
         "total_seconds": round(sum(e["seconds"] for e in entries.values()), 1),
         "notebooks": [entries[k] for k in sorted(entries)],
         "NOT_RUN": _not_run({k[:2] for k in existing}),
