@@ -89,7 +89,8 @@ def test_manifest_within_budget():
     slow = {e["notebook"]: e["seconds"] for e in man["notebooks"] if e["seconds"] > course.NOTEBOOK_BUDGET_S}
     assert not slow, f"notebooks over {course.NOTEBOOK_BUDGET_S} s with default parameters: {slow}"
     total = sum(e["seconds"] for e in man["notebooks"])
-    assert total <= course.SUITE_BUDGET_S, f"the suite takes {total:.0f} s, over issue 5's {course.SUITE_BUDGET_S} s"
+    budget = course.SUITE_BUDGET_S
+    assert total <= budget, f"the suite takes {total:.0f} s, over issue 5's {budget} s"
     assert course.CI_PASSES * total <= course.CI_NOTEBOOK_BUDGET_S, (
         f"CI runs each notebook {course.CI_PASSES} times: {course.CI_PASSES} x {total:.0f} s exceeds the "
         f"{course.CI_NOTEBOOK_BUDGET_S} s CI budget; make the defaults smaller (FULL=True: papermill)"
