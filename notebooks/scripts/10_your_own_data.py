@@ -365,9 +365,10 @@ display(Markdown(markdown_table([r for n, res in results.items() for r in metric
 
 BASE_END_MD = md(r"""
 What you should see: on the bundled `oldtown` test split CV reaches minFDE6 of about 7.4 m with a miss rate
-near 0.84 (narrow curvy streets, 6 s horizon); on the three real Waymo databases CI uses, CV gets about 3.7 m
-and CTRV is worse (about 6.3 m): a turn rate estimated from 1 s of noisy headings and held for 6 s overshoots
-when drivers straighten out. The per-database rows show how different the databases are.
+near 0.84 (narrow curvy streets, 6 s horizon), and CTRV does a little better (about 7.0 m): the turn rate it
+holds helps on curvy streets. On the three real Waymo databases CI uses, CV gets about 3.7 m and CTRV is
+worse (about 4.2 m): a turn rate held for 6 s overshoots when drivers straighten out. The per-database rows
+show how different the databases are.
 """)
 
 BASE_CHECK = code(r"""
