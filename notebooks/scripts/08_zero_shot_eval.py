@@ -358,7 +358,7 @@ before $t_H$, and none of them to read the map well yet.
 
 INSTRUCTOR = md(r"""
 **Instructor note** (dropped from the student version). Students tend to read the table as a verdict on the
-paper. Make them say what was trained (seconds, 60 samples, one seed) before they interpret it, and ask what
+paper. Make them say what was trained (seconds, 72 samples, one seed) before they interpret it, and ask what
 would have to change for the order to flip (more data, more epochs, seeds for error bars). A good homework:
 run `papermill 08_zero_shot_eval.ipynb out.ipynb -p FULL True` and compare the two tables.
 """, tags=["instructor"])
