@@ -41,7 +41,8 @@ course, and checks that your machine is ready.
 **Paper**: Sections I (Introduction, Fig. 1), III-A (Problem statement) and III-B (Overall architecture, Fig.
 2) of `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 5 s on 2 CPU cores (measured: `notebooks/manifest.json`).
+**Run time**: about 6 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 """)
 
 IMPORTS = code(r"""

@@ -36,8 +36,8 @@ course is trained on.
 $\mathcal{D}_H$, map $M$), Eq. (1) (bicycle model), Section IV-A (datasets converted with ScenarioNet) of
 `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 18 s on 2 CPU cores, measured on a busy shared machine (about 8 s of CPU time; see
-`notebooks/manifest.json`).
+**Run time**: about 7 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 """)
 
 IMPORTS = code(r"""

@@ -28,8 +28,9 @@ Notebook 01 is useful for the recorded tracks but not required.
 **Paper**: Section III-D (CausalODE decoder, "Physics-guided neural ODE"), Eq. (1)-(2); Section IV-B (6 MLPs of
 width 200 with 3 layers, dopri5) -- `../shared/paper/pcm-paper.tex`.
 
-**Run time**: ≈ 40 s on 2 busy CPU cores with the defaults (measured: 38 s wall, 15 s of CPU time, while other
-jobs shared the machine -- less on an idle laptop; `notebooks/manifest.json`). `FULL = True`: about 8 minutes.
+**Run time**: about 11 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL = True`:
+about 8 minutes.
 """)
 
 IMPORTS = code(r"""

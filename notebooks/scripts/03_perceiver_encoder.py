@@ -34,7 +34,9 @@ behind it, scaled dot-product attention.
 Perceiver-like encoder $g_{\theta_1}$) and IV-B (sizes). The attention formula is the paper's Eq. (4).
 Code: `pcm_lite/encoder.py`.
 
-**Run time**: about 17 s with the defaults, measured under `pytest --nbval-lax` with 2 torch threads on a 2-core machine shared with other jobs (9 s of CPU time; an idle laptop should be faster). `FULL=True` (paper sizes, through papermill) takes longer.
+**Run time**: about 9 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL=True` (paper
+sizes, through papermill) takes longer.
 """)
 
 IMPORTS = code(r"""

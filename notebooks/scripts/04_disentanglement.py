@@ -36,7 +36,9 @@ the intervention $do(\mathbf{Z}_M^-)$ with standard-Gaussian samples), Eq. (5) (
 choice $k = 0.5$, $\lambda = 1$ of IV-B. Code: `pcm_lite/disentangle.py`, `pcm_lite/model.py`,
 `pcm_lite/losses.py`.
 
-**Run time**: about 22 s with the defaults, measured under `pytest --nbval-lax` with 2 torch threads on a 2-core machine shared with other jobs (11 s of CPU time; an idle laptop should be faster). `FULL=True` (paper sizes, through papermill) takes longer.
+**Run time**: about 10 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL=True` (paper
+sizes, through papermill) takes longer.
 """)
 
 IMPORTS = code(r"""

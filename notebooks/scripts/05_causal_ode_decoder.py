@@ -36,7 +36,9 @@ branch).
 **Paper**: Section III-D (CausalODE decoder: physics-guided neural ODE, causal attention module, Eq. (3)–(4)), and
 IV-B (8 decoder layers, sizes). Code: `pcm_lite/decoder.py`, `pcm_lite/model.py`.
 
-**Run time**: about 24 s with the defaults, measured under `pytest --nbval-lax` with 2 torch threads on a 2-core machine shared with other jobs (13 s of CPU time; an idle laptop should be faster). `FULL=True` (paper sizes, through papermill) takes longer.
+**Run time**: about 10 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL=True` (paper
+sizes, through papermill) takes longer.
 """)
 
 IMPORTS = code(r"""

@@ -30,8 +30,8 @@ intervened branch, $\tilde Y$) help but are not required.
 **Paper**: Section III-E (Objective function), Eq. (5), (6), (7); Section IV-C (metrics) --
 `../shared/paper/pcm-paper.tex`. Implementation details follow UniTraj / MTR, which the paper builds on.
 
-**Run time**: ≈ 20 s on 2 busy CPU cores with the defaults (measured: 18 s wall, 10 s of CPU time, while other
-jobs shared the machine; `notebooks/manifest.json`).
+**Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 """)
 
 IMPORTS = code(r"""

@@ -32,9 +32,9 @@ writes. Notebook 08 evaluates such a model in the cities it has never seen.
 **Paper**: Section IV-B (implementation details: AdamW, OneCycleLR, 100 epochs) and the objective Eq. (7) of
 Section III-E (`../shared/paper/pcm-paper.tex`).
 
-**Run time**: about 30 s on 2 CPU cores with the defaults, measured on a busy machine
-(`notebooks/manifest.json`); most of it is the training run of Section 4. `FULL = True` trains on the whole
-source split for 10 epochs (about a minute).
+**Run time**: about 9 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL = True`
+trains on the whole source split for 10 epochs (about a minute).
 """)
 
 IMPORTS = code(r"""

@@ -33,10 +33,10 @@ unseen scenes for every method in the spirit of Fig. 3.
 **Paper**: Section IV-C (metrics), IV-D (baselines), IV-E (Tables I-II), IV-G (qualitative examples, Fig. 3)
 of `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 30 s on 2 CPU cores with the defaults, measured on a busy machine
-(`notebooks/manifest.json`), mostly the two classroom-sized training runs. `FULL = True` trains on the whole
-source split for 10 epochs (about a minute); the paper-scale version of the table, with three seeds, is
-`pcm-lite reproduce`.
+**Run time**: about 10 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL = True`
+trains on the whole source split for 10 epochs (about a minute); the paper-scale version of the table, with
+three seeds, is `pcm-lite reproduce`.
 """)
 
 IMPORTS = code(r"""

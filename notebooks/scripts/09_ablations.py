@@ -38,9 +38,9 @@ them.
 **Paper**: Section IV-F (ablation study: Table III, Table IV "impact of $k$", Fig. 4 "sensitivity of
 $\lambda$") of `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 30 s on 2 CPU cores with the defaults, measured on a busy machine
-(`notebooks/manifest.json`): one classroom-sized training run and its evaluation on four cities. A sweep of
-the paper's grids is 9 such runs; `FULL = True` trains on the whole source split for 10 epochs.
+**Run time**: about 9 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. A sweep of the
+paper's grids is 9 such runs; `FULL = True` trains on the whole source split for 10 epochs.
 """)
 
 IMPORTS = code(r"""

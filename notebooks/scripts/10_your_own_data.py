@@ -30,9 +30,8 @@ miss rate, brier-minFDE) -- this notebook uses them from `pcm_lite` and recalls 
 **Paper**: Section IV-A (datasets converted with ScenarioNet and UniTraj; cross-dataset evaluation) and IV-C
 (metrics) of `../shared/paper/pcm-paper.tex`.
 
-**Run time**: about 20 s on 2 CPU cores with the bundled sample, measured on a busy shared machine (about 9 s
-of CPU time; `notebooks/manifest.json`); on your data it grows with `MAX_FILES`. Run it on your own folder
-with `papermill notebooks/10_your_own_data.ipynb out.ipynb -p DATA_DIR /path/to/databases`.
+**Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+`notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 """)
 
 IMPORTS = code(r"""
