@@ -176,6 +176,13 @@ COURSE: tuple[Lesson, ...] = (
 )
 
 
+def nbval_command(*targets) -> list[str]:
+    """The ``pytest --nbval-lax`` command line CI uses on notebooks or folders (per-cell timeout included)."""
+    return [
+        sys.executable, "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider", "--nbval-lax",
+        f"--nbval-cell-timeout={CELL_TIMEOUT_S}", *map(str, targets),
+    ]
+
 def notebooks_dir() -> Path:
     """Return ``notebooks/`` (resolved from the package, never from the working directory)."""
     return paths.repo_root() / "notebooks"

@@ -184,28 +184,23 @@ def reproduce(
             quick_note,
         )
         viz_results.plot_ablation(rows, fig_dir / "ablation.png")
-    if k_keys:
-        rows = sweep_rows(reg, "k", plan.k_values, k_keys, source)
-        written["k_sensitivity"] = write_table(
+    sweeps = (
+        ("k", "k", plan.k_values, k_keys, "k_sensitivity", "Domain-invariant fraction k (Table IV)"),
+        ("lambda", "λ", plan.lambda_values, lam_keys, "lambda_sensitivity", "Weight λ of L_do (Fig. 4)"),
+    )
+    for param, label, values, sweep_keys, stem, title in sweeps:
+        if not sweep_keys:
+            continue
+        rows = sweep_rows(reg, param, values, sweep_keys, source)
+        written[stem] = write_table(
             rows,
-            [("k", "k"), *METRIC_COLUMNS],
+            [(param, label), *METRIC_COLUMNS],
             out_dir,
-            "k_sensitivity",
-            f"Domain-invariant fraction k (Table IV): unseen-city mean, seeds {plan.sweep_seeds}",
+            stem,
+            f"{title}: unseen-city mean, seeds {plan.sweep_seeds}",
             quick_note,
         )
-        viz_results.plot_sweep(rows, "k", fig_dir / "k_sensitivity.png")
-    if lam_keys:
-        rows = sweep_rows(reg, "lambda", plan.lambda_values, lam_keys, source)
-        written["lambda_sensitivity"] = write_table(
-            rows,
-            [("lambda", "λ"), *METRIC_COLUMNS],
-            out_dir,
-            "lambda_sensitivity",
-            f"Weight λ of L_do (Fig. 4): unseen-city mean, seeds {plan.sweep_seeds}",
-            quick_note,
-        )
-        viz_results.plot_sweep(rows, "lambda", fig_dir / "lambda_sensitivity.png")
+        viz_results.plot_sweep(rows, param, fig_dir / f"{stem}.png")
     walls["tables"] = time.perf_counter() - t - walls["baselines"]
 
     if "latency" not in skip:

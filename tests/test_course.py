@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import textwrap
 
 import nbformat
@@ -302,18 +301,7 @@ def test_verify_exercises_finds_vacuous_and_failing_checks(tmp_path):
 
 def _nbval(*paths):
     proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pytest",
-            "-q",
-            "-rf",
-            "-p",
-            "no:cacheprovider",
-            "--nbval-lax",
-            f"--nbval-cell-timeout={course.CELL_TIMEOUT_S}",
-            *map(str, paths),
-        ],
+        course.nbval_command(*paths),
         capture_output=True,
         text=True,
         cwd=paths[0].parent,

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import importlib.util
 import subprocess
-import sys
 
 import pytest
 
@@ -102,18 +101,7 @@ def test_manifest_within_budget():
 
 
 def _pytest_nbval(folder, timeout_s):
-    cmd = [
-        sys.executable,
-        "-m",
-        "pytest",
-        "-q",
-        "-rf",
-        "-p",
-        "no:cacheprovider",
-        "--nbval-lax",
-        f"--nbval-cell-timeout={course.CELL_TIMEOUT_S}",
-        str(folder),
-    ]
+    cmd = course.nbval_command(folder)
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=folder, timeout=timeout_s)
     return proc.returncode, " ".join(cmd[2:]), proc.stdout[-6000:] + proc.stderr[-3000:]
 
