@@ -144,7 +144,12 @@ def map_type_index(type_str: str) -> int:
 
 
 def choose_anchor(scenario: Scenario, cfg: FeatureConfig) -> int:
-    """The anchor step t_H: ``current_time_index`` if it leaves T_H - 1 earlier steps, else T_H - 1 (= 20)."""
+    """The anchor step t_H: ``current_time_index`` if it leaves T_H - 1 earlier steps, else T_H - 1 (= 20).
+
+    A file without ``current_time_index`` that is shorter than T_H + T steps gets T_H - 1 here too, but
+    :func:`target_selection` skips its targets as ``ambiguous_anchor``. Used in
+    ``notebooks/10_your_own_data.ipynb``, whose exercise 1 re-derives both rules (``anchor_step``).
+    """
     need = cfg.history_steps - 1
     cti = scenario.current_time_index
     if cti is not None and cti >= need:

@@ -13,7 +13,8 @@ through
 :class:`RestrictedUnpickler`, which allows numpy arrays and a few builtins and refuses everything else, so
 that a
 downloaded file cannot run code. :func:`pcm_lite.canonical.canonicalize` turns the raw dict into a
-:class:`pcm_lite.scenario.Scenario`. Introduced in ``notebooks/01_scenarios.ipynb``.
+:class:`pcm_lite.scenario.Scenario`. Introduced in ``notebooks/01_scenarios.ipynb``;
+:func:`find_databases` (every database under a folder of them) in ``notebooks/10_your_own_data.ipynb``.
 """
 
 from __future__ import annotations
@@ -34,9 +35,9 @@ from pcm_lite.scenario import Scenario
 
 __all__ = [
     "ALLOWED_GLOBALS", "MAPPING_FILE", "SUMMARY_FILE", "MissingScenarioFilesWarning", "RestrictedUnpickler",
-    "ScenarioFormatError", "UnsafePickleError", "canonicalize", "export_file_name", "is_scenario_file",
-    "iter_scenarios", "load_scenario", "missing_files", "read_dataset_summary", "read_scenario", "safe_load",
-    "scenario_path", "write_dataset",
+    "ScenarioFormatError", "UnsafePickleError", "canonicalize", "export_file_name", "find_databases",
+    "is_scenario_file", "iter_scenarios", "load_scenario", "missing_files", "read_dataset_summary",
+    "read_scenario", "safe_load", "scenario_path", "write_dataset",
 ]
 
 SUMMARY_FILE = "dataset_summary.pkl"
@@ -247,6 +248,39 @@ def iter_scenarios(folder: str | os.PathLike, skip_missing: bool = False) -> Ite
     _, files, mapping = read_dataset_summary(folder, check_file_existence=True, skip_missing=skip_missing)
     for name in files:
         yield load_scenario(scenario_path(folder, mapping, name))
+
+
+def find_databases(root: str | os.PathLike) -> list[Path]:
+    """Every ScenarioNet database at or below ``root`` (``root`` itself included), sorted.
+
+    The rule: a folder holding ``dataset_summary.pkl`` is a database and is **not** searched further (a
+    merged database lists its sub-databases itself: counting them again would read every scenario twice); a
+    folder without a summary is a database if it holds scenario files (:func:`is_scenario_file`: ``sd_*.pkl``
+    or ``<digits>.pkl``), and its sub-folders are still searched. Hidden folders (``.cache``, ...) are
+    skipped; a folder reached twice through symbolic links is searched once. A missing ``root`` raises
+    ``FileNotFoundError`` naming it (a file: ``NotADirectoryError``). Introduced in
+    ``notebooks/10_your_own_data.ipynb``.
+    """
+    root = Path(root)
+    expected = "expected a ScenarioNet database or a folder of them"
+    if not root.exists():
+        raise FileNotFoundError(f"{root}: no such folder ({expected})")
+    if not root.is_dir():
+        raise NotADirectoryError(f"{root}: not a folder ({expected})")
+    found, todo, seen = [], [root], set()
+    while todo:  # depth first, in name order
+        folder = todo.pop()
+        if folder.resolve() in seen:  # a symbolic link back into the tree
+            continue
+        seen.add(folder.resolve())
+        if (folder / SUMMARY_FILE).is_file():
+            found.append(folder)  # a database; a merged one reaches its sub-databases through its mapping
+            continue
+        entries = sorted(folder.iterdir())
+        if any(p.is_file() and is_scenario_file(p.name) for p in entries):
+            found.append(folder)  # scenario files without a summary (it is rebuilt from their names)
+        todo += reversed([p for p in entries if p.is_dir() and not p.name.startswith(".")])
+    return sorted(found)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -245,6 +245,78 @@ def test_is_scenario_file():
     assert not sn.is_scenario_file("1a.pkl")
 
 
+# ------------------------------------------------------------------------------------------ find_databases
+
+
+def _database_tree(top: Path, raw) -> Path:
+    """A folder of databases of every kind ``find_databases`` must tell apart; returns ``top``."""
+    sn.write_dataset(top / "plain", [raw(0)])  # summary + mapping + sd_*.pkl
+    a = sn.write_dataset(top / "merged" / "part_a", [raw(1)])  # a merged database and its sub-databases
+    b = sn.write_dataset(top / "merged" / "part_b", [raw(2)])
+    _pickle_to(top / "merged" / sn.SUMMARY_FILE, {n: {} for n in a + b})
+    _pickle_to(top / "merged" / sn.MAPPING_FILE, {**{n: "part_a" for n in a}, **{n: "part_b" for n in b}})
+    loose = sn.write_dataset(top / "loose", [raw(3)])  # scenario files only, no summary, no mapping
+    (top / "loose" / sn.SUMMARY_FILE).unlink()
+    (top / "loose" / sn.MAPPING_FILE).unlink()
+    (top / "loose" / "deeper").mkdir()  # below a summary-less database: a digits-only name
+    shutil.copy(top / "loose" / loose[0], top / "loose" / "deeper" / "0.pkl")
+    (top / "results").mkdir()  # pickles that are not scenario files
+    _pickle_to(top / "results" / "metrics.pkl", {"minADE6": 1.0})
+    _pickle_to(top / "results" / "sd_notes.txt", {})
+    shutil.copytree(top / "plain", top / ".cache" / "views" / "plain")  # hidden: skipped
+    (top / "empty").mkdir()
+    return top
+
+
+def test_find_databases_applies_the_rule(tmp_path, tiny_raw_scenario):
+    top = _database_tree(tmp_path / "data", tiny_raw_scenario)
+    found = sn.find_databases(top)
+    assert found == [top / "loose", top / "loose" / "deeper", top / "merged", top / "plain"]
+    assert all(isinstance(p, Path) for p in found)
+    # every database found reads, and the merged one yields its sub-databases' scenarios exactly once
+    ids = [sc.id for db in found for sc in sn.iter_scenarios(db)]
+    assert sorted(ids) == ["tiny-0", "tiny-1", "tiny-2", "tiny-3", "tiny-3"]
+    # a str root works too, and a database as root is returned alone (its sub-folders are not searched)
+    assert sn.find_databases(str(top / "merged")) == [top / "merged"]
+    assert sn.find_databases(top / "merged" / "part_b") == [top / "merged" / "part_b"]
+    assert sn.find_databases(top / "empty") == []
+    assert sn.find_databases(top / "results") == []
+
+
+def test_find_databases_sorted_and_hidden_skipped(tmp_path, tiny_raw_scenario):
+    raw = tiny_raw_scenario
+    for name in ("b", "a", "c/z", "c/y"):
+        sn.write_dataset(tmp_path / name, [raw(0)])
+    sn.write_dataset(tmp_path / ".hidden", [raw(1)])
+    sn.write_dataset(tmp_path / "c" / ".git", [raw(2)])
+    assert sn.find_databases(tmp_path) == [tmp_path / "a", tmp_path / "b", tmp_path / "c/y", tmp_path / "c/z"]
+
+
+def test_find_databases_survives_a_symlink_loop(tmp_path, tiny_raw_scenario):
+    sn.write_dataset(tmp_path / "top" / "db", [tiny_raw_scenario(0)])
+    try:
+        (tmp_path / "top" / "db_link").symlink_to(tmp_path / "top" / "db", target_is_directory=True)
+        (tmp_path / "top" / "loop").symlink_to(tmp_path / "top", target_is_directory=True)
+    except OSError:
+        pytest.skip("no symbolic links on this file system")
+    assert sn.find_databases(tmp_path / "top") == [tmp_path / "top" / "db"]
+
+
+def test_find_databases_missing_root_names_the_path(tmp_path):
+    missing = tmp_path / "no" / "such" / "folder"
+    with pytest.raises(FileNotFoundError, match=str(missing)):
+        sn.find_databases(missing)
+    (tmp_path / "a_file.pkl").write_bytes(b"x")
+    with pytest.raises(NotADirectoryError, match="a_file.pkl"):
+        sn.find_databases(tmp_path / "a_file.pkl")
+
+
+def test_find_databases_on_real_data(real_dir):
+    found = sn.find_databases(real_dir)
+    assert [p.name for p in found] == sorted(p.name for p in real_dir.iterdir() if p.is_dir())
+    assert all(sn.read_dataset_summary(db)[1] for db in found)
+
+
 # --------------------------------------------------------------------------------- converter variants
 
 

@@ -6,7 +6,7 @@ CI also runs it with ``DATA_DIR=../shared/scenarionet-real`` (a folder of three 
 
 from __future__ import annotations
 
-from pcm_lite.course import code, exercise, md, new_notebook, notebooks_dir, save
+from pcm_lite.course import code, exercise, md, new_notebook, notebooks_dir, save, source_cell
 
 TITLE = md(r"""
 # 10 · Your own ScenarioNet data: conversion, the pipeline on DATA_DIR
@@ -35,6 +35,7 @@ miss rate, brier-minFDE) -- this notebook uses them from `pcm_lite` and recalls 
 """)
 
 IMPORTS = code(r"""
+import dataclasses
 import hashlib
 import os
 import pickle
@@ -55,8 +56,12 @@ from pcm_lite.commands.inspect import collect_stats, format_stats
 from pcm_lite.config import get_config
 from pcm_lite.evaluate import METRIC_LABELS, METRICS, evaluate, markdown_table
 from pcm_lite.metrics import aggregate, compute_metrics
+from pcm_lite.scenario import Scenario, Track
 from pcm_lite.train import load_checkpoint, train
 from pcm_lite.utils import check_close, seed_everything, set_threads
+
+# module-level names that the package code shown below uses (cells marked `# pcm_lite:` run as in the package)
+from pcm_lite.scenarionet import SUMMARY_FILE, is_scenario_file
 """)
 
 PARAMETERS = code(r"""
@@ -169,27 +174,22 @@ FIND_MD = md(r"""
 ## 3. The databases under `DATA_DIR`
 
 `DATA_DIR` may be one database or a folder of them (CI runs this notebook on a folder holding three real Waymo
-databases). The rule: a folder is a database if it holds `dataset_summary.pkl`, or scenario files (`sd_*.pkl`,
-`<digits>.pkl`) without one. A folder with a summary is not searched further: a merged database lists its
-sub-databases itself, and counting them again would read every scenario twice. Hidden folders are skipped.
+databases). `scenarionet.find_databases` finds them with one rule: a folder is a database if it holds
+`dataset_summary.pkl`, or scenario files (`sd_*.pkl`, `<digits>.pkl`) without one. A folder with a summary is
+not searched further: a merged database lists its sub-databases itself, and counting them again would read
+every scenario twice. A folder without one is still searched below (converters split a database over
+`<db>_0`, `<db>_1`, ... sub-folders). Hidden folders (`.cache`, `.git`, ...) are skipped. This is the
+package's code (the `# pcm_lite:` cell is kept equal to it by a test):
+""")
+
+FIND_SRC = source_cell("scenarionet.find_databases")
+
+FIND_VIEW_MD = md(r"""
 With more than `MAX_FILES` files, a database is read through a small *view* database whose mapping points back
 into it -- the same mechanism a merged database uses.
 """)
 
 FIND = code(r"""
-def discover_databases(root):
-    # Every ScenarioNet database at or below root (the rule above), in sorted order.
-    root = Path(root)
-    if (root / scenarionet.SUMMARY_FILE).is_file():
-        return [root]
-    entries = sorted(root.iterdir())
-    found = [root] if any(p.is_file() and scenarionet.is_scenario_file(p.name) for p in entries) else []
-    for sub in entries:
-        if sub.is_dir() and not sub.name.startswith("."):
-            found += discover_databases(sub)
-    return found
-
-
 def view_of(db, n):
     # db itself, or (when it lists more than n files) a small database of its first n files: a summary and a
     # mapping that point back into db -- the same trick ScenarioNet's merge uses. Kept under the cache folder.
@@ -206,7 +206,7 @@ def view_of(db, n):
     return view
 
 
-databases = discover_databases(data_root)
+databases = scenarionet.find_databases(data_root)
 if not databases:
     raise FileNotFoundError(f"no ScenarioNet database (dataset_summary.pkl or sd_*.pkl) under {data_root}")
 name_of = {db: (str(db.relative_to(data_root)) if db != data_root else db.name) for db in databases}
@@ -432,65 +432,71 @@ EX_MD = md("## 10. Exercises\n\nEach exercise has a cell for your code and a che
 
 EX1 = exercise(
     prompt=r"""
-**Exercise 1 -- find every database.** Write `find_databases(root)` returning the sorted list of database
-folders at or below `root` (as `Path`s), with the rule of section 3: a folder with `dataset_summary.pkl` is a
-database and is **not** searched further; a folder without one is a database if it holds scenario files
-(`scenarionet.is_scenario_file`), and its sub-folders are still searched; hidden folders (`.cache`, ...) are
-skipped. The check builds a small tree in a
-temporary folder (a plain database, a merged one, loose `sd_*.pkl` files, a digits-only `0.pkl`, a folder of
-other pickles) and compares.
+**Exercise 1 -- the anchor step of a file.** Files disagree about "now" (section 2, row *time*): Waymo motion
+files store `current_time_index` 10 in 91 steps, Waymo 20 s files store 0 in about 199 steps, nuScenes files
+store none. Write `anchor_step(current_time_index, length, history_steps=21, future_steps=60)` returning the
+anchor step $t_H$ that `pcm_lite` cuts a file's samples at, or `None` when the file gives no sample:
+
+- the file's `current_time_index` when at least `history_steps - 1` steps come before it;
+- otherwise the first step that has `history_steps - 1` steps before it;
+- but `None` when the file stores no index (`current_time_index is None`) **and** has fewer than
+  `history_steps + future_steps` steps: such a truncated window (a nuScenes prediction window of 20 past +
+  1 + 60 future steps, cut to 66, 71 or 76 steps where the scene ran out) does not say where "now" is, so
+  its targets are skipped and counted as `ambiguous_anchor`.
+
+The check compares your function with what `pcm_lite` does (`features.choose_anchor` and the
+`ambiguous_anchor` count of `features.target_selection`) on the scenarios of section 5 and on hand-made files
+-- with the course's 21 + 60 steps and with shorter windows.
 """,
     solution=r"""
-def find_databases(root):
-    # Sorted database folders at or below root (the rule of section 3).
+def anchor_step(current_time_index, length, history_steps=21, future_steps=60):
+    # The anchor step t_H of a file of `length` steps, or None when its anchor is ambiguous.
     ### BEGIN SOLUTION
-    root = Path(root)
-    if (root / scenarionet.SUMMARY_FILE).is_file():
-        return [root]
-    entries = sorted(root.iterdir())
-    found = [root] if any(p.is_file() and scenarionet.is_scenario_file(p.name) for p in entries) else []
-    for sub in entries:
-        if sub.is_dir() and not sub.name.startswith("."):
-            found += find_databases(sub)
-    return sorted(found)
+    need = history_steps - 1  # steps that must come before the anchor
+    if current_time_index is None and length < history_steps + future_steps:
+        return None  # a truncated window that does not say where "now" is
+    if current_time_index is not None and current_time_index >= need:
+        return int(current_time_index)
+    return need
     ### END SOLUTION
 """,
     check=r"""
-tree = Path(tempfile.mkdtemp(prefix="pcm10-tree-"))
+def hand_made(length, current_time_index):
+    # A file of `length` steps holding one parked car, valid throughout: a target at any anchor.
+    car = Track("car", "VEHICLE", np.zeros((length, 2)), np.zeros(length), np.zeros((length, 2)),
+                np.ones(length, dtype=bool), np.full(length, 4.5), np.full(length, 1.9))
+    return Scenario(f"hand-{length}-{current_time_index}", "hand-made", length, {"car": car}, {},
+                    current_time_index=current_time_index)
 
 
-def touch(rel, obj=None):  # a file in the tree: a pickled builtin dict, or a few dummy bytes
-    p = tree / rel
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_bytes(pickle.dumps(obj, protocol=4) if obj is not None else b"x")
+def pcm_lite_anchor(sc, fcfg):
+    # What the package does with a file: its anchor, or None when every target is skipped as ambiguous.
+    _, skipped = features.target_selection(sc, fcfg)
+    return None if skipped["ambiguous_anchor"] else features.choose_anchor(sc, fcfg)
 
 
-touch("plain/dataset_summary.pkl", {"sd_a_0.pkl": {}})
-touch("plain/dataset_mapping.pkl", {"sd_a_0.pkl": ""})
-touch("plain/sd_a_0.pkl")
-touch("merged/dataset_summary.pkl", {"sd_b_0.pkl": {}, "sd_b_1.pkl": {}})
-touch("merged/dataset_mapping.pkl", {"sd_b_0.pkl": "part_0", "sd_b_1.pkl": "part_1"})
-for i in (0, 1):
-    touch(f"merged/part_{i}/dataset_summary.pkl", {f"sd_b_{i}.pkl": {}})
-    touch(f"merged/part_{i}/sd_b_{i}.pkl")
-touch("loose/sd_c_0.pkl")
-touch("loose/deeper/0.pkl")
-touch("results/metrics.pkl", {"minADE6": 1.0})
-touch(".cache/views/sd_d_0.pkl")
-(tree / "empty").mkdir()
-want = [tree / "loose", tree / "loose" / "deeper", tree / "merged", tree / "plain"]
-got = find_databases(tree)
-assert got is not None, "find_databases should return a list"
-got = sorted(Path(p) for p in got)
-assert not any(".cache" in p.parts for p in got), "hidden folders such as .cache are skipped"
-assert tree / "results" not in got, "a folder of other pickles (results/metrics.pkl) is not a database"
-assert tree / "merged" / "part_0" not in got, "do not search inside a database that has a summary (merged)"
-assert tree / "loose" in got, "a folder with sd_*.pkl files but no summary is a database too"
-assert tree / "loose" / "deeper" in got, "keep searching below a summary-less folder (deeper/0.pkl)"
-rel = lambda ps: [str(p.relative_to(tree)) for p in ps]
-assert got == want, f"expected {rel(want)}, got {rel(got)}"
-assert sorted(find_databases(data_root)) == sorted(databases), "on DATA_DIR it finds what section 3 found"
-print("find_databases OK")
+H, F = cfg.features.history_steps, cfg.features.future_steps
+compared = 0
+for db_name, sid, T, cti, anchor, _, _, n_targets, skipped in per_scenario:  # the scenarios of section 5
+    if n_targets == 0 and skipped == "-":
+        continue  # no vehicle to predict: the package's answer cannot be told apart from None here
+    want = None if isinstance(skipped, dict) and skipped.get("ambiguous_anchor") else anchor
+    got = anchor_step(cti, T, history_steps=H, future_steps=F)
+    assert got == want, f"{db_name}/{sid} (T = {T}, current_time_index = {cti}): expected {want}, got {got}"
+    compared += 1
+assert compared > 0, "at least one scenario of section 5 should be compared"
+shorter = dataclasses.replace(cfg.features, history_steps=11, future_steps=30)
+cases = [(91, 10), (91, 20), (91, 35), (199, 0), (41, 3), (45, 12),  # (length, current_time_index)
+         (200, None), (81, None), (80, None), (76, None), (50, None), (41, None), (40, None)]
+for fcfg in (cfg.features, shorter):
+    H, F = fcfg.history_steps, fcfg.future_steps
+    for length, cti in cases:
+        want = pcm_lite_anchor(hand_made(length, cti), fcfg)
+        got = anchor_step(cti, length, history_steps=H, future_steps=F)
+        assert got is None or isinstance(got, (int, np.integer)), "anchor_step should return an int or None"
+        call = f"anchor_step({cti}, {length}, history_steps={H}, future_steps={F})"
+        assert got == want, f"{call}: pcm_lite uses {want}, got {got}"
+print(f"anchor_step OK on {compared} scenarios of {data_root.name} and {2 * len(cases)} hand-made files")
 """)
 
 EX2 = exercise(
@@ -538,7 +544,8 @@ SUMMARY = md(r"""
 - The evaluation is the same for baselines and models: `pcm_lite.evaluate.evaluate` on a `ScenarioDataset`,
   aggregated per database with `pcm_lite.metrics.aggregate`. A seconds-long classroom PCM does not beat CV;
   a checkpoint from notebook 07 / `pcm-lite train` is what to evaluate here.
-- Used from `pcm_lite`: `scenarionet`, `features`, `dataset`, `evaluate`, `metrics`, `baselines`, `train`,
+- Used from `pcm_lite`: `scenarionet` (`find_databases`: every database under a folder, merged ones once),
+  `features` (`choose_anchor`, `target_selection`), `dataset`, `evaluate`, `metrics`, `baselines`, `train`,
   `viz`, `commands.inspect`. This is the last notebook: the course map in `notebooks/README.md` sends you back
   to any part.
 
@@ -557,7 +564,7 @@ def build():
     return new_notebook([
         TITLE, IMPORTS, PARAMETERS, SETUP,
         CONVERT_MD, VARIANTS_MD,
-        FIND_MD, FIND, FIND_CHECK, COUNTS_MD, COUNTS, CANON_MD, CANON, CANON_CHECK,
+        FIND_MD, FIND_SRC, FIND_VIEW_MD, FIND, FIND_CHECK, COUNTS_MD, COUNTS, CANON_MD, CANON, CANON_CHECK,
         DATA_MD, DATA, DATA_CHECK, SCENE_MD, SCENE,
         BASE_MD, BASE, BASE_CHECK, BASE_END_MD, MODEL_MD, MODEL, MODEL_CHECK, MODEL_END_MD,
         EX_MD, *EX1, *EX2,
