@@ -25,8 +25,11 @@ Decisions where the paper is silent (quoted in notebook 05):
 * **Context.** C is layer-normed once at the end of the encoder; K and V are linear maps of C (Eq. 3)
   with no further normalisation; the m queries use pre-LayerNorm blocks with residuals.
 * **The ODE sees only the state** s(t_H), as in the paper (``MLP_i(x_i, y_i, theta_i, v_i)``); it is
-  not conditioned on the scene context. :class:`pcm_lite.neural_ode.NeuralODE` accepts a ``context`` for
-  experiments, but this decoder does not use it.
+  not conditioned on the scene context. In the target's own frame s(t_H) = (0, 0, 0, v), so every rollout
+  is a function of the speed alone. ``cfg.ode_context = "kinematic"`` (an extension, off by default) also
+  hands each MLP the target's *measured* yaw rate and acceleration at t_H (:func:`kinematic_context`,
+  2 numbers from its own history, no map, no neighbours): physics that holds in every city, and what a
+  CTRV model extrapolates.
 * **Without the ODE** (``cfg.use_ode=False``, Wayformer-style): m learned query vectors, mu predicted
   directly, no rollout.
 """
@@ -41,6 +44,32 @@ from pcm_lite.encoder import POS_SCALE, VEL_SCALE, FeedForward, MultiHeadAttenti
 from pcm_lite.neural_ode import NeuralODE
 
 RHO_LIMIT: float = 0.5  #: rho = RHO_LIMIT * tanh(.) (UniTraj's clip range)
+ODE_CONTEXTS: tuple[str, ...] = ("none", "kinematic")  #: values of ModelConfig.ode_context
+YAW_RATE_SCALE: float = 0.5  #: rad/s; the measured yaw rate enters the ODE MLPs divided by this
+ACCEL_SCALE: float = 3.0  #: m/s^2; the measured acceleration enters the ODE MLPs divided by this
+
+
+def kinematic_context(agents: torch.Tensor, agents_mask: torch.Tensor, window_s: float = 1.0) -> torch.Tensor:
+    """The target's measured yaw rate and acceleration at t_H, normalised: ``(B, 2)``.
+
+    ``agents (B, A, H, F_A)``, ``agents_mask (B, A, H)``; the target is agent 0. Channel 0: the least-squares
+    yaw rate of the last ``window_s`` seconds (:func:`pcm_lite.baselines.estimate_yaw_rate`, the CTRV
+    baseline's estimate) / :data:`YAW_RATE_SCALE`; channel 1: the mean longitudinal acceleration (the
+    ``ax, ay`` channels projected on the heading) over the same valid steps / :data:`ACCEL_SCALE`. Both
+    clipped to [-3, 3]; 0 where the history has no valid step. Introduced in
+    notebooks/05_causal_ode_decoder.ipynb.
+    """
+    from pcm_lite.baselines import _CH, estimate_yaw_rate
+
+    a0, mk = agents[:, 0], agents_mask[:, 0].bool()  # (B, H, F_A), (B, H)
+    omega = estimate_yaw_rate(a0, mk, window_s=window_s)  # (B,) rad/s
+    t = a0[..., _CH["time"]]  # (B, H) seconds relative to t_H
+    t_last = torch.where(mk, t, torch.full_like(t, -float("inf"))).max(dim=-1).values  # (B,)
+    w = (mk & (t >= t_last[:, None] - window_s - 1e-6)).to(a0)  # (B, H)
+    a_lon = a0[..., _CH["ax"]] * a0[..., _CH["cos_theta"]] + a0[..., _CH["ay"]] * a0[..., _CH["sin_theta"]]
+    accel = (w * a_lon).sum(-1) / w.sum(-1).clamp(min=1.0)  # (B,) m/s^2
+    ctx = torch.stack([omega / YAW_RATE_SCALE, accel / ACCEL_SCALE], dim=-1)  # (B, 2)
+    return torch.nan_to_num(ctx).clamp(-3.0, 3.0)
 
 
 def rollout_features(rollout: torch.Tensor) -> torch.Tensor:
@@ -121,8 +150,12 @@ class CausalODEDecoder(nn.Module):
         super().__init__()
         self.cfg, self.future_steps, self.m = cfg, future_steps, cfg.num_modes
         d = cfg.d
+        if cfg.ode_context not in ODE_CONTEXTS:
+            raise ValueError(f"ModelConfig.ode_context must be one of {ODE_CONTEXTS}, "
+                             f"got {cfg.ode_context!r}")
+        self.ode_context_dim = 2 if cfg.ode_context == "kinematic" else 0
         if cfg.use_ode:
-            self.ode = NeuralODE(cfg, num_steps=future_steps)
+            self.ode = NeuralODE(cfg, context_dim=self.ode_context_dim, num_steps=future_steps)
             self.query = RolloutQuery(d, cfg.num_modes, future_steps)
         else:
             self.ode = None
@@ -141,11 +174,15 @@ class CausalODEDecoder(nn.Module):
                 w[:, :2].zero_()
                 b[:, :2].zero_()
 
-    def rollout(self, state0):
-        """Roll out the m neural ODEs from s(t_H) (B, 4) -> (B, m, T, 4)."""
+    def rollout(self, state0, context=None):
+        """Roll out the m neural ODEs from s(t_H) (B, 4) -> (B, m, T, 4); ``context`` (B, 2) from
+        :func:`kinematic_context` when ``cfg.ode_context = "kinematic"``."""
         if self.ode is None:
             raise RuntimeError("this decoder was built with ModelConfig.use_ode=False: it has no neural ODE")
-        return self.ode(state0)
+        if self.ode_context_dim and context is None:
+            raise ValueError("ModelConfig.ode_context='kinematic': pass "
+                             "kinematic_context(agents, agents_mask) as context")
+        return self.ode(state0, context if self.ode_context_dim else None)
 
     def forward(self, context, rollout=None, return_attn: bool = False):
         """Decode m modes from the context; see the class docstring."""

@@ -113,9 +113,13 @@ def quick_plan() -> Plan:
 
 
 def full_plan() -> Plan:
-    """``reproduce`` (<= 60 min on 2 cores): a larger generated source city (100 training scenarios, about
-    1400 samples) and 30 test scenarios per city, 10 epochs, 3 seeds for the zero-shot table and the
-    ablation, every sweep point of the paper (1 seed). 20 distinct training runs (14 of them with the ODE)."""
+    """``reproduce`` (<= 60 min on 2 cores): a larger generated source city (400 training scenarios, about
+    4,200 samples) and 30 test scenarios per city, 20 epochs, 3 seeds for the zero-shot table and the
+    ablation, every sweep point of the paper (1 seed). 20 distinct training runs (14 of them with the ODE).
+
+    Why 400 x 20 and not the 100 x 10 of the first version: with 4x the data and 8x the steps both learned
+    models improve on every city (PCM-lite seed 0 unseen minFDE6 7.98 -> 7.10 m, Wayformer-lite 10.74 ->
+    7.76 m); the run then takes about 40 minutes on 2 cores instead of 9."""
     return Plan(
         name="full",
         seeds=[0, 1, 2],
@@ -123,9 +127,9 @@ def full_plan() -> Plan:
         sweep_seeds=[0],
         k_values=[0.2, 0.4, 0.5, 0.6, 0.8],
         lambda_values=[0.0, 0.25, 0.5, 0.75, 1.0],
-        epochs=10,
+        epochs=20,
         data="generate",
-        n_train=100,
+        n_train=400,
         n_test=30,
         latency_repeats=50,
         figure_scenes=6,

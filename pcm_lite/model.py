@@ -36,7 +36,7 @@ from torch import nn
 from pcm_lite import disentangle
 from pcm_lite.batch import Batch
 from pcm_lite.config import Config, ModelConfig
-from pcm_lite.decoder import CausalODEDecoder
+from pcm_lite.decoder import CausalODEDecoder, kinematic_context
 from pcm_lite.encoder import PerceiverEncoder, SceneEmbedding
 
 
@@ -105,7 +105,10 @@ class PCM(nn.Module):
             ctx = torch.cat([ctx, enc["context_do"]])  # (2B, num_latents, d)
         rollout = rollout_in = None
         if self.cfg.use_ode:
-            rollout = self.decoder.rollout(batch.state0)  # (B, m, 60, 4), shared by both branches
+            kin = None
+            if self.decoder.ode_context_dim:  # cfg.ode_context = "kinematic": measured yaw rate, acceleration
+                kin = kinematic_context(batch.agents, batch.agents_mask)  # (B, 2)
+            rollout = self.decoder.rollout(batch.state0, kin)  # (B, m, 60, 4), shared by both branches
             rollout_in = torch.cat([rollout, rollout]) if do else rollout
         dec = self.decoder(ctx, rollout_in, return_attn)
         out = {"traj": dec["traj"][:B], "logits": dec["logits"][:B]}

@@ -86,3 +86,56 @@ def test_ode_decoder_needs_rollout_and_backprops_into_ode():
     assert ode_grad > 0
     for name, p in dec.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
+
+
+def _circling_history(omega: float, accel: float, v_end: float = 8.0, H: int = 21, A: int = 3):
+    """Agents (1, A, H, F_A) whose target turns at ``omega`` rad/s and speeds up at ``accel`` m/s^2."""
+    from pcm_lite.batch import AGENT_FEATURES, F_A
+
+    ch = {n: i for i, n in enumerate(AGENT_FEATURES)}
+    t = torch.arange(-(H - 1), 1, dtype=torch.float32) * 0.1  # (H,) seconds, 0 at t_H
+    theta = omega * t  # heading 0 at t_H: the target's own frame
+    agents = torch.zeros(1, A, H, F_A)
+    a = agents[0, 0]
+    a[:, ch["time"]] = t
+    a[:, ch["sin_theta"]], a[:, ch["cos_theta"]] = torch.sin(theta), torch.cos(theta)
+    a[:, ch["ax"]], a[:, ch["ay"]] = accel * torch.cos(theta), accel * torch.sin(theta)
+    a[:, ch["vx"]] = v_end + accel * t
+    mask = torch.zeros(1, A, H, dtype=torch.bool)
+    mask[0, 0] = True
+    return agents, mask
+
+
+@pytest.mark.parametrize("omega,accel", [(0.3, 1.5), (-0.2, -2.0), (0.0, 0.0)])
+def test_kinematic_context_measures_yaw_rate_and_acceleration(omega, accel):
+    from pcm_lite.decoder import ACCEL_SCALE, YAW_RATE_SCALE, kinematic_context
+
+    agents, mask = _circling_history(omega, accel)
+    ctx = kinematic_context(agents, mask)
+    assert ctx.shape == (1, 2)
+    assert ctx[0, 0] * YAW_RATE_SCALE == pytest.approx(omega, abs=1e-3)
+    assert ctx[0, 1] * ACCEL_SCALE == pytest.approx(accel, abs=1e-3)
+    # only the last second counts: an old, different manoeuvre does not leak in
+    agents2, mask2 = _circling_history(omega, accel)
+    agents2[0, 0, :5, 6] = 50.0  # ax 1.5-2 s before t_H
+    assert torch.allclose(kinematic_context(agents2, mask2), ctx, atol=1e-5)
+    # an empty history gives zeros, never NaN
+    assert torch.equal(kinematic_context(agents, torch.zeros_like(mask)), torch.zeros(1, 2))
+
+
+def test_kinematic_context_conditions_the_rollout():
+    from pcm_lite.decoder import kinematic_context
+
+    cfg = dataclasses.replace(lite().model, ode_context="kinematic")
+    dec = CausalODEDecoder(cfg)
+    with pytest.raises(ValueError, match="kinematic_context"):
+        dec.rollout(_state0(1))
+    left, right = (kinematic_context(*_circling_history(w, 0.0)) for w in (0.3, -0.3))
+    r_left, r_right = dec.rollout(_state0(1), left), dec.rollout(_state0(1), right)
+    assert r_left.shape == (1, cfg.num_modes, 60, 4)
+    assert (r_left - r_right).abs().max() > 1e-3  # the measured yaw rate reaches the dynamics MLPs
+    with pytest.raises(ValueError, match="ode_context"):
+        CausalODEDecoder(dataclasses.replace(lite().model, ode_context="map"))
+    # the paper's form ignores a context argument it was not built for
+    plain = CausalODEDecoder(lite().model)
+    assert torch.equal(plain.rollout(_state0(1), left), plain.rollout(_state0(1)))

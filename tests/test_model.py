@@ -206,3 +206,35 @@ def test_decoder_cross_attention_is_not_uniform_at_init():
     N = cfg.model.num_latents
     for x in a:
         assert float((x * N - 1).abs().mean()) > 0.1
+
+
+def _turning(batch, omega: float, accel: float):
+    """The batch with its targets' history headings turning at ``omega`` rad/s, accelerating at ``accel``."""
+    from pcm_lite.batch import AGENT_FEATURES
+
+    ch = {n: i for i, n in enumerate(AGENT_FEATURES)}
+    H = batch.agents.shape[2]
+    theta = omega * (torch.arange(H, dtype=torch.float32) - (H - 1)) * 0.1  # (H,) 0 at t_H
+    a = batch.agents[:, 0]  # (B, H, F_A), a view
+    a[..., ch["sin_theta"]], a[..., ch["cos_theta"]] = torch.sin(theta), torch.cos(theta)
+    a[..., ch["ax"]], a[..., ch["ay"]] = accel * torch.cos(theta), accel * torch.sin(theta)
+    return batch
+
+
+def test_kinematic_ode_context_reaches_the_rollout_through_the_model():
+    """ode_context="kinematic": the target's measured turning changes the rollout; neighbours do not."""
+    losses = pytest.importorskip("pcm_lite.losses")
+    cfg = lite().replace(ode_context="kinematic")
+    model = PCM(cfg.model).train()
+    b = _turning(_batch(cfg, B=4), 0.3, 1.0)
+    out = model(b, generator=torch.Generator().manual_seed(0))
+    loss, _ = losses.pcm_loss(out, b, cfg.model.lambda_do)
+    loss.backward()
+    assert model.decoder.ode.dynamics.mlp.weights[0].grad[:, 5:].abs().sum() > 0  # the context rows learn
+    model.eval()
+    b2 = _turning(_batch(cfg, B=4), 0.3, 1.0)
+    b2.agents[:, 1:] = b2.agents[:, 1:].flip(2)  # neighbours changed, target's history kept
+    with torch.no_grad():
+        assert torch.allclose(model(b)["rollout"], model(b2)["rollout"], atol=1e-6)
+        b3 = _turning(_batch(cfg, B=4), -0.3, -1.0)  # the same states, turning the other way
+        assert (model(b)["rollout"] - model(b3)["rollout"]).abs().max() > 1e-3
