@@ -63,7 +63,10 @@ from pcm_lite import decoder, losses, paths
 from pcm_lite.batch import Batch
 from pcm_lite.config import ModelConfig, lite, paper
 from pcm_lite.dataset import ScenarioDataset, collate
-from pcm_lite.decoder import RHO_LIMIT, CausalAttentionLayer, CausalODEDecoder, RolloutQuery, rollout_features
+from pcm_lite.decoder import (
+    ODE_CONTEXTS, RHO_LIMIT, CausalAttentionLayer, CausalODEDecoder, RolloutQuery, kinematic_context,
+    rollout_features,
+)
 from pcm_lite.encoder import POS_SCALE, VEL_SCALE, FeedForward, MultiHeadAttention
 from pcm_lite.model import MODEL_VARIANTS, PCM, build_model, count_parameters, wayformer_lite
 from pcm_lite.neural_ode import NeuralODE
@@ -244,7 +247,8 @@ def decision(title, doc=decoder.__doc__):
     return "> " + " ".join(out)[2:]
 
 
-display(Markdown(decision("Residual on the rollout") + "\n\n" + decision("Output channels")))
+display(Markdown("\n\n".join(decision(t) for t in ("Residual on the rollout", "Output channels",
+                                                      "The ODE sees only the state"))))
 """)
 
 DEC_SRC = source_cell("decoder.CausalODEDecoder")
