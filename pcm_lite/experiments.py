@@ -555,6 +555,62 @@ def headline_numbers(summary: dict) -> dict:
     }
 
 
+#: (label, lower, upper) of the manoeuvre bins: |heading change| in degrees between t_H and the future's end
+MANOEUVRE_BINS: tuple[tuple[str, float, float], ...] = (
+    ("straight < 10°", 0.0, 10.0),
+    ("gentle 10-45°", 10.0, 45.0),
+    ("turn > 45°", 45.0, 360.0),
+)
+
+
+def heading_change_deg(target: np.ndarray, target_mask: np.ndarray, min_step: float = 0.05) -> np.ndarray:
+    """|heading change| (degrees, ``(B,)``) of each future ``target (B, T, 2)`` with ``target_mask (B, T)``.
+
+    The target's frame has heading 0 at t_H, so the change is the direction of the last future displacement
+    between two valid steps; a car whose last such step is shorter than ``min_step`` m (stopped), or that has
+    none, counts as 0. Introduced in ``notebooks/09_ablations.ipynb``.
+    """
+    t, m = np.asarray(target, dtype=np.float64), np.asarray(target_mask, dtype=bool)
+    d = np.diff(t, axis=1)  # (B, T - 1, 2)
+    ok = m[:, 1:] & m[:, :-1]  # (B, T - 1) both ends valid
+    T1 = ok.shape[1]
+    last = np.where(ok.any(1), T1 - 1 - np.argmax(ok[:, ::-1], axis=1), -1)  # (B,) last valid pair or -1
+    seg = d[np.arange(len(d)), last.clip(min=0)]  # (B, 2)
+    moving = (last >= 0) & (np.linalg.norm(seg, axis=-1) >= min_step)
+    return np.where(moving, np.degrees(np.abs(np.arctan2(seg[:, 1], seg[:, 0]))), 0.0)
+
+
+def manoeuvre_rows(predictors: dict[str, list], cfg: Config, test_sets: dict[str, Path]) -> list[dict]:
+    """minFDE6 per test city and manoeuvre bin (:data:`MANOEUVRE_BINS`): where the zero-shot error lies.
+
+    ``predictors``: ``{method: [predictor, ...]}`` (one per seed; a baseline is a one-element list). Rows
+    ``{"city", "manoeuvre", "n", "share", <method>: (mean, std over the list)}``; a bin without samples gets
+    ``None`` cells. Introduced in ``notebooks/09_ablations.ipynb``.
+    """
+    from pcm_lite.dataset import ScenarioDataset
+    from pcm_lite.evaluate import evaluate
+
+    rows = []
+    for city, folder in test_sets.items():
+        ds = ScenarioDataset([folder], cfg.features, verbose=False)
+        if len(ds) == 0:
+            continue
+        target = np.stack([ds[i]["target"] for i in range(len(ds))])  # (N, T, 2)
+        mask = np.stack([ds[i]["target_mask"] for i in range(len(ds))])  # (N, T)
+        dh = heading_change_deg(target, mask)  # (N,)
+        fde = {
+            name: [np.asarray(evaluate(p, [folder], cfg, dataset=ds)["per_sample"]["minFDE6"]) for p in preds]
+            for name, preds in predictors.items()
+        }  # {method: [(N,) per seed]}
+        for label, lo, hi in MANOEUVRE_BINS:
+            sel = (dh >= lo) & (dh < hi)
+            row = {"city": city, "manoeuvre": label, "n": int(sel.sum()), "share": float(sel.mean())}
+            for name, per_seed in fde.items():
+                row[name] = mean_std([float(f[sel].mean()) for f in per_seed]) if sel.any() else None
+            rows.append(row)
+    return rows
+
+
 def qualitative_figure(
     checkpoints: dict[str, Path], test_sets: dict[str, Path], path: Path, n_scenes: int = 4
 ) -> Path:
@@ -608,7 +664,7 @@ def qualitative_figure(
 def __getattr__(name: str):
     """``pcm_lite.experiments.reproduce`` (and the other orchestration names) live in
     :mod:`pcm_lite.reproduction`; imported lazily here to avoid an import cycle."""
-    if name in ("reproduce", "latency_table", "latency_rows", "write_summary"):
+    if name in ("reproduce", "latency_table", "latency_rows", "manoeuvre_table", "write_summary"):
         from pcm_lite import reproduction
 
         return getattr(reproduction, name)

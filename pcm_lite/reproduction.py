@@ -30,6 +30,7 @@ from pcm_lite.experiments import (
     baseline_results,
     count_text,
     headline_numbers,
+    manoeuvre_rows,
     per_seed_results,
     prepare_data,
     qualitative_figure,
@@ -51,8 +52,9 @@ def reproduce(
 ) -> dict:
     """Run every experiment of the plan and write tables, figures and ``SUMMARY.md`` to ``out_dir``.
 
-    ``skip`` may name ``ablation``, ``k``, ``lambda``, ``latency``, ``figures``. Returns a dict of the
-    headline numbers, the wall times and the written files. Introduced in ``notebooks/09_ablations.ipynb``.
+    ``skip`` may name ``ablation``, ``k``, ``lambda``, ``manoeuvre``, ``latency``, ``figures``. Returns a
+    dict of the headline numbers, the wall times and the written files. Introduced in
+    ``notebooks/09_ablations.ipynb``.
     """
     from pcm_lite import paths
 
@@ -203,6 +205,11 @@ def reproduce(
         viz_results.plot_sweep(rows, param, fig_dir / f"{stem}.png")
     walls["tables"] = time.perf_counter() - t - walls["baselines"]
 
+    if "manoeuvre" not in skip:  # where the zero-shot error lies: minFDE6 by city and manoeuvre
+        t = time.perf_counter()
+        written["manoeuvre"] = manoeuvre_table(plan, data, reg, zs_keys, source, out_dir, quick_note)
+        walls["manoeuvre table"] = time.perf_counter() - t
+
     if "latency" not in skip:
         t = time.perf_counter()
         written["latency"] = latency_table(plan, out_dir, fig_dir)
@@ -234,6 +241,34 @@ def reproduce(
         "runs": len(reg.specs),
         "tables": tabs,
     }
+
+
+def manoeuvre_table(
+    plan: Plan, data: dict, reg, zs_keys: dict, source: str, out_dir: Path, note: str = ""
+) -> dict:
+    """minFDE6 per test city and manoeuvre (straight / gentle / turn) of the zero-shot models (every seed)
+    and the physics baselines; :func:`pcm_lite.experiments.manoeuvre_rows`. Returns :func:`write_table`'s
+    dict."""
+    from pcm_lite.evaluate import make_baseline
+    from pcm_lite.train import load_checkpoint
+
+    cfg = plan.base_config()
+    preds = {
+        name: [load_checkpoint(Path(reg.get(k)["run_dir"]) / "best.pt")[0] for k in keys.values()]
+        for name, keys in zs_keys.items()
+    }
+    preds.update({name: [make_baseline(b, cfg.model.num_modes)] for name, b in PHYSICS.items()})
+    rows = manoeuvre_rows(preds, cfg, {c: d["test"] for c, d in data.items()})
+    for r in rows:
+        r["city"] = f"{r['city']} (in-domain)" if r["city"] == source else r["city"]
+        r["share"] = f"{100 * r['share']:.0f} %"
+    cols = [("city", "test city"), ("manoeuvre", "future heading change"), ("n", "samples"),
+            ("share", "share"), *[(name, name) for name in preds]]
+    return write_table(
+        rows, cols, out_dir, "manoeuvre",
+        f"minFDE6 by manoeuvre (trained on {source}; learned models: mean ± std over seeds {plan.seeds})",
+        note,
+    )
 
 
 def latency_table(plan: Plan, out_dir: Path, fig_dir: Path) -> dict:

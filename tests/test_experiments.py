@@ -88,7 +88,7 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     args = ["reproduce", "--tiny", "--out", str(out), "--no-progress"]
     assert main([*args, "--threads", "1", "--jobs", "1"]) == 0
     for name in ("zero_shot", "zero_shot_cities", "domain_gap", "ablation", "k_sensitivity",
-                 "lambda_sensitivity", "latency"):
+                 "lambda_sensitivity", "manoeuvre", "latency"):
         assert (out / f"{name}.md").is_file() and (out / f"{name}.csv").is_file(), name
     for fig in ("qualitative", "zero_shot_cities", "ablation", "k_sensitivity", "lambda_sensitivity",
                 "latency", "loss_curves"):
@@ -105,8 +105,13 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     for method in ("PCM-lite", "Wayformer-lite", "Constant velocity", "CTRV"):
         assert f"| {method} |" in zs
     assert " ± " in zs and "TINY RUN" in zs
+    man = (out / "manoeuvre.md").read_text()
+    header = man.splitlines()[2]
+    assert "gridtown (in-domain)" in man and "straight < 10°" in man and "turn > 45°" in man
+    assert all(m in header for m in ("PCM-lite", "Wayformer-lite", "Constant velocity", "CTRV"))
     summary = (out / "SUMMARY.md").read_text()
     assert "The bar" in summary and "Ablation" in summary and "TINY RUN" in summary
+    assert "minFDE6 by manoeuvre" in summary
     # shared runs: PCM seed 0 (k = 0.5, lambda = 1) serves the zero-shot table, the ablation and both sweeps,
     # so PCM at seed 0 trains 3 times (default, k = 0.2, lambda = 0) and 8 runs fill 12 table cells
     runs = sorted(p.name for p in (out / "runs").iterdir())
@@ -128,3 +133,25 @@ def test_reproduce_only_latency_trains_nothing(tmp_path):
     md = (out / "latency.md").read_text()
     assert "| PCM-lite |" in md and "| Constant velocity |" in md and not (out / "runs").exists()
     assert (out / "figures" / "latency.png").is_file()
+
+
+def test_heading_change_bins_straight_gentle_turn_and_stopped():
+    from pcm_lite.experiments import MANOEUVRE_BINS, heading_change_deg
+
+    t = np.arange(1, 61, dtype=float) * 0.5  # (60,) metres along the path
+    straight = np.stack([t, 0 * t], -1)
+    ang = np.radians(np.linspace(0, 30, 60))
+    gentle = np.stack([np.cumsum(0.5 * np.cos(ang)), np.cumsum(0.5 * np.sin(ang))], -1)
+    right = np.concatenate([straight[:30], straight[29] + np.stack([0 * t[:30], -t[:30]], -1)])  # 90° right
+    stopped = np.zeros((60, 2))
+    target = np.stack([straight, gentle, right, stopped])  # (4, 60, 2)
+    mask = np.ones((4, 60), dtype=bool)
+    dh = heading_change_deg(target, mask)
+    assert dh == pytest.approx([0.0, 30.0, 90.0, 0.0], abs=0.6)
+    mask[2, 30:] = False  # the turn unobserved: the last valid pair still heads straight
+    mask[1, 58] = False  # a gap: the last pair with both ends valid is (56, 57), at ~29°
+    dh2 = heading_change_deg(target, mask)
+    assert dh2[2] == pytest.approx(0.0, abs=1e-6) and 28.0 < dh2[1] < 30.0
+    assert heading_change_deg(target[:1], np.zeros((1, 60), dtype=bool))[0] == 0.0  # nothing valid
+    labels = [next(lab for lab, lo, hi in MANOEUVRE_BINS if lo <= d < hi) for d in dh]
+    assert labels == ["straight < 10°", "gentle 10-45°", "turn > 45°", "straight < 10°"]

@@ -244,16 +244,20 @@ default $k$ (the paper varies one at a time; `--grid` runs the product) -- passi
 -p RESULTS_JSON <out>/sweep/k..._lambda....json` and collecting every JSON into `sweep.csv` / `sweep.json`.
 Other parameters go along (`-p SEED 1`, `-p USE_ODE False`, `-p FULL True`). A small grid to try first:
 
-```bash pcm-lite course run --sweep --k 0.2 0.8 --lambdas 0 1        # 4 runs of this notebook, ~2 minutes
-pcm-lite course run --sweep                                    # the paper's grids: 9 runs pcm-lite course run
---sweep -p FULL True -p SEED 1 --out /tmp/sweep_s1   # longer runs, another seed ```
+```bash
+pcm-lite course run --sweep --k 0.2 0.8 --lambdas 0 1                       # 4 runs of this notebook, ~2 minutes
+pcm-lite course run --sweep                                                 # the paper's grids: 9 runs
+pcm-lite course run --sweep -p FULL True -p SEED 1 --out /tmp/sweep_s1     # longer runs, another seed
+```
 
 **`pcm-lite reproduce`** runs the whole study in one process and shares training runs where the configuration
 is identical (the full PCM at $k = 0.5$, $\lambda = 1$ is the zero-shot PCM, the ablation's last row and a
 point of both sweeps): `--quick` (1 seed, 3 values each of $k$ and $\lambda$, bundled data, about 5 minutes)
 or the full plan (3 seeds for the zero-shot table and the ablation, every sweep point, larger generated
-cities, about an hour). It writes markdown + CSV tables (`ablation`, `k_sensitivity`, `lambda_sensitivity`,
-`zero_shot`, ...), figures and `SUMMARY.md`.
+cities, about 40 minutes). It writes markdown + CSV tables (`ablation`, `k_sensitivity`, `lambda_sensitivity`,
+`zero_shot`, ...), figures and `SUMMARY.md`. One table is a diagnosis rather than a paper table: `manoeuvre`
+splits each city's minFDE6 by how much the future turns (straight < 10°, gentle 10-45°, turn > 45°,
+`experiments.heading_change_deg`), which shows *where* a zero-shot model loses to constant velocity.
 """)
 
 PLANS = code(r"""
@@ -344,7 +348,7 @@ if not found:
     print("No results on this machine yet. Make them with\n"
           "  pcm-lite course run --sweep --k 0.2 0.8 --lambdas 0 1   # this notebook, 4 runs (~2 min)\n"
           "  pcm-lite reproduce --quick                              # every table, 1 seed (~5 min)\n"
-          "  pcm-lite reproduce                                      # the full plan, 3 seeds (~1 h)\n"
+          "  pcm-lite reproduce                                      # the full plan, 3 seeds (~40 min)\n"
           "and run this cell again.")
 """)
 

@@ -49,14 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--skip",
         nargs="*",
         default=[],
-        choices=["ablation", "k", "lambda", "latency", "figures"],
+        choices=["ablation", "k", "lambda", "manoeuvre", "latency", "figures"],
         help="experiments to leave out",
     )
     parser.add_argument(
         "--only",
         nargs="+",
         default=None,
-        choices=["zero_shot", "ablation", "k", "lambda", "latency"],
+        choices=["zero_shot", "ablation", "k", "lambda", "manoeuvre", "latency"],
         help="run only these experiments (the zero-shot table always comes with a training experiment; "
         "--only latency trains nothing)",
     )
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = args.jobs if args.jobs is not None else (2 if (os.cpu_count() or 1) >= 2 else 1)
     skip = list(args.skip)
     if args.only:
-        skip += [x for x in ("ablation", "k", "lambda", "latency") if x not in args.only]
+        skip += [x for x in ("ablation", "k", "lambda", "manoeuvre", "latency") if x not in args.only]
         if args.only == ["latency"]:
             from pcm_lite.reproduction import latency_table
             from pcm_lite.train import training_threads
