@@ -20,6 +20,9 @@ Decisions where the paper is silent (quoted in notebook 05):
   the offset's weights start at zero, so an untrained decoder predicts exactly the physics rollout and
   training learns corrections. With ``ode_residual=False`` (the paper's literal "final linear projection
   to produce Y") the head predicts ``mu = 20 m * out`` directly and the rollout only shapes the queries.
+  Every head's mu rows start at zero (a direct head then first predicts a standing car): with nn.Linear's
+  random init each of the 60 steps gets its own ~12 m offset, and 20 epochs of training still leave
+  Wayformer-lite's best modes zig-zagging around the path (measured; see ``pcm-lite reproduce``).
 * **Output channels.** ``log sigma`` is the raw head output (the loss clips it to [-1.609, 5], as UniTraj
   does); ``rho = 0.5 tanh(.)`` so that it is always a valid correlation in [-0.5, 0.5], UniTraj's range.
 * **Context.** C is layer-normed once at the end of the encoder; K and V are linear maps of C (Eq. 3)
@@ -167,12 +170,16 @@ class CausalODEDecoder(nn.Module):
         self.head = nn.Linear(d, future_steps * 5)  # final linear projection to Y
         self.logit_head = nn.Linear(d, 1)
         self.residual = bool(cfg.use_ode and cfg.ode_residual)
-        if self.residual:  # mu offsets start at zero: the untrained decoder predicts the physics rollout
-            with torch.no_grad():
-                w = self.head.weight.view(future_steps, 5, d)
-                b = self.head.bias.view(future_steps, 5)
-                w[:, :2].zero_()
-                b[:, :2].zero_()
+        # The mu rows of the head start at zero. Residual head: the untrained decoder predicts exactly
+        # the physics rollout. Direct head (Wayformer-lite, pcm_no_ode, pcm_direct): it predicts a
+        # standing car, and the 60 steps start equal. With nn.Linear's random init, each step would get
+        # its own offset of about 0.6 x 20 m = 12 m. Training never fully removes that: the best modes
+        # stay zig-zags.
+        with torch.no_grad():
+            w = self.head.weight.view(future_steps, 5, d)
+            b = self.head.bias.view(future_steps, 5)
+            w[:, :2].zero_()
+            b[:, :2].zero_()
 
     def rollout(self, state0, context=None):
         """Roll out the m neural ODEs from s(t_H) (B, 4) -> (B, m, T, 4); ``context`` (B, 2) from

@@ -70,6 +70,8 @@ def test_learned_queries_without_ode():
     out = dec(C)
     assert out["traj"].shape == (2, cfg.num_modes, 60, 5)
     assert not torch.allclose(out["traj"][:, 0], out["traj"][:, 1])  # modes differ
+    # mu starts at zero for every step: no random per-step offsets (they made zig-zag trajectories)
+    assert torch.equal(out["traj"][..., :2], torch.zeros_like(out["traj"][..., :2]))
     with pytest.raises(RuntimeError, match="use_ode=False"):
         dec.rollout(_state0())
 

@@ -307,12 +307,13 @@ print("unseen / in-domain - 1: " + ", ".join(f"{n} {100 * g:+.0f} %" for n, g in
 """)
 
 EVAL_SAYS = md(r"""
-**Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown; about
-6-15 s of training per model, depending on the machine's load) the unseen-city minFDE6 was 10.1 m for PCM-lite,
-16.1 m for Wayformer-lite, 8.6 m for constant velocity and 9.7 m for CTRV. So at this budget
+**Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown; a few
+seconds of training per model: 2.5 s for PCM-lite, 0.6 s for Wayformer-lite on a quiet machine) the unseen-city
+minFDE6 was 10.1 m for PCM-lite,
+24.1 m for Wayformer-lite, 8.6 m for constant velocity and 9.7 m for CTRV. So at this budget
 **constant velocity wins**; CTRV and PCM-lite follow within 0.4 m of each other, far ahead of Wayformer-lite,
-whose learned queries start from nothing while PCM's ODE queries start as kinematically plausible arcs (see
-the wiggles in the figure below). CTRV beats CV on the winding cities (oldtown 7.0 vs 7.4 m, riverside 11.1
+whose learned queries and direct head start from a standing car (every mode at the origin) while PCM's ODE
+queries start as kinematically plausible arcs. CTRV beats CV on the winding cities (oldtown 7.0 vs 7.4 m, riverside 11.1
 vs 11.8 m) but loses on fast boulevard (10.9 vs 6.6 m): a yaw rate held for six seconds moves the end point
 by about $v\,\delta\omega\,t^2/2$ per error $\delta\omega$ -- at 15 m/s, 0.05 rad/s already gives 13 m --
 and, spending two modes on the turn, CTRV covers speed changes more coarsely than CV ($\times 0.6$-$1.2$
@@ -320,7 +321,7 @@ vs $\times 0.4$-$1.4$).
 
 **The gap needs a reference.** The unseen cities are harder than gridtown for *every* method: boulevard is 70
 km/h, riverside winds. Constant velocity, which has nothing city-specific to lose, is +165 % worse there;
-PCM-lite +109 %, Wayformer-lite +20 % (from a bad in-domain start). So compare a learned model's gap with the
+PCM-lite +109 %, Wayformer-lite +24 % (from a bad in-domain start). So compare a learned model's gap with the
 physics baseline's gap, not with zero.
 
 More training is not automatically enough. With `FULL = True` (the whole source split: 232 training samples,
