@@ -21,8 +21,9 @@ Decisions where the paper is silent (quoted in notebook 05):
   training learns corrections. With ``ode_residual=False`` (the paper's literal "final linear projection
   to produce Y") the head predicts ``mu = 20 m * out`` directly and the rollout only shapes the queries.
   Every head's mu rows start at zero (a direct head then first predicts a standing car): with nn.Linear's
-  random init each of the 60 steps gets its own ~12 m offset, and 20 epochs of training still leave
-  Wayformer-lite's best modes zig-zagging around the path (measured; see ``pcm-lite reproduce``).
+  random init each of the 60 steps gets its own ~12 m offset, and 20 epochs of training left
+  Wayformer-lite's best modes zig-zagging around the path (the full plan of ``pcm-lite reproduce``, before
+  this init; the README gives both runs' numbers).
 * **Output channels.** ``log sigma`` is the raw head output (the loss clips it to [-1.609, 5], as UniTraj
   does); ``rho = 0.5 tanh(.)`` so that it is always a valid correlation in [-0.5, 0.5], UniTraj's range.
 * **Context.** C is layer-normed once at the end of the encoder; K and V are linear maps of C (Eq. 3)
