@@ -229,6 +229,26 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
     return out
 
 
+def course_data(source: str | None = None) -> tuple[dict[str, dict[str, Path]], str, str]:
+    """The notebooks' data: ``(data, source, origin)``.
+
+    ``data`` is :func:`prepare_data` of the bundled ``data/sample``, or, in a copy without it, of small
+    generated cities (12 train / 6 test scenarios, cached under :func:`pcm_lite.paths.cache_dir`).
+    ``source`` is the given city or the first one. ``origin`` says in words which of the two it is.
+    A source city without data raises ``ValueError`` naming the cities there are. Introduced in
+    ``notebooks/07_training.ipynb``.
+    """
+    try:
+        data, origin = prepare_data(Plan(data="sample")), "the bundled data/sample"
+    except FileNotFoundError:  # no bundled sample
+        data = prepare_data(Plan(data="generate", n_train=12, n_test=6, source=source or None))
+        origin = "small generated databases (no data/sample in this copy)"
+    source = source or next(iter(data))
+    if source not in data:
+        raise ValueError(f"SOURCE = {source!r} has no data; cities: {sorted(data)}")
+    return data, source, origin
+
+
 def _preset_order(names: Sequence[str]) -> list[str]:
     try:
         from pcm_lite.synthetic import CITIES

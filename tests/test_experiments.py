@@ -155,3 +155,17 @@ def test_heading_change_bins_straight_gentle_turn_and_stopped():
     assert heading_change_deg(target[:1], np.zeros((1, 60), dtype=bool))[0] == 0.0  # nothing valid
     labels = [next(lab for lab, lo, hi in MANOEUVRE_BINS if lo <= d < hi) for d in dh]
     assert labels == ["straight < 10°", "gentle 10-45°", "turn > 45°", "straight < 10°"]
+
+
+def test_course_data_bundled_sample_and_a_missing_source():
+    from pcm_lite import paths
+    from pcm_lite.experiments import course_data
+
+    if not (paths.sample_dir() / "gridtown" / "train").is_dir():
+        pytest.skip("no bundled data/sample in this copy")
+    data, source, origin = course_data(None)
+    assert source == next(iter(data)) == "gridtown" and origin == "the bundled data/sample"
+    assert set(data["oldtown"]) == {"train", "test"}
+    assert course_data("riverside")[1] == "riverside"
+    with pytest.raises(ValueError, match="atlantis.*cities"):
+        course_data("atlantis")

@@ -58,7 +58,7 @@ from pcm_lite import paths
 from pcm_lite.config import Config, ModelConfig, lite, paper
 from pcm_lite.dataset import ScenarioDataset, collate
 from pcm_lite.evaluate import evaluate
-from pcm_lite.experiments import Plan, prepare_data
+from pcm_lite.experiments import course_data
 from pcm_lite.features import SKIP_REASONS
 from pcm_lite.losses import gmm_loss, intervention_loss, pcm_loss
 from pcm_lite.model import build_model, count_parameters
@@ -89,14 +89,8 @@ if FULL:  # the lite preset's own recipe on the whole split
 FIG_DIR = paths.generated_figures_dir()  # git-ignored
 RUN_DIR = paths.cache_dir() / "notebook_runs" / "07_training"  # git-ignored; emptied for a fresh run
 shutil.rmtree(RUN_DIR, ignore_errors=True)
-try:
-    DATA = prepare_data(Plan(data="sample"))  # {city: {"train": folder, "test": folder}}
-    DATA_ORIGIN = "the bundled data/sample"
-except FileNotFoundError:  # no bundled sample: small generated cities, cached under paths.cache_dir()
-    DATA = prepare_data(Plan(data="generate", n_train=12, n_test=6, source=SOURCE or None))
-    DATA_ORIGIN = "small generated databases (no data/sample in this copy)"
-SOURCE = SOURCE or next(iter(DATA))
-assert SOURCE in DATA, f"SOURCE = {SOURCE!r} has no data; cities: {sorted(DATA)}"
+# {city: {"train": folder, "test": folder}}: the bundled data/sample, else small generated cities
+DATA, SOURCE, DATA_ORIGIN = course_data(SOURCE)
 print(f"cities {list(DATA)} from {DATA_ORIGIN}; source city: {SOURCE}; torch threads = {n_threads}")
 """)
 

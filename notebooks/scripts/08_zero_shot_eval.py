@@ -56,9 +56,8 @@ from pcm_lite.dataset import ScenarioDataset
 from pcm_lite.evaluate import METRICS, markdown_table
 from pcm_lite.experiments import (
     METRIC_COLUMNS,
-    Plan,
+    course_data,
     evaluate_cities,
-    prepare_data,
     qualitative_figure,
     relative_margin,
     zero_shot_tables,
@@ -89,14 +88,8 @@ if FULL:  # the lite preset's own recipe on the whole split
 FIG_DIR = paths.generated_figures_dir()  # git-ignored
 RUN_DIR = paths.cache_dir() / "notebook_runs" / "08_zero_shot_eval"  # git-ignored; emptied for a fresh run
 shutil.rmtree(RUN_DIR, ignore_errors=True)
-try:
-    DATA = prepare_data(Plan(data="sample"))  # {city: {"train": folder, "test": folder}}
-    DATA_ORIGIN = "the bundled data/sample"
-except FileNotFoundError:  # no bundled sample: small generated cities, cached under paths.cache_dir()
-    DATA = prepare_data(Plan(data="generate", n_train=12, n_test=6, source=SOURCE or None))
-    DATA_ORIGIN = "small generated databases (no data/sample in this copy)"
-SOURCE = SOURCE or next(iter(DATA))
-assert SOURCE in DATA, f"SOURCE = {SOURCE!r} has no data; cities: {sorted(DATA)}"
+# {city: {"train": folder, "test": folder}}: the bundled data/sample, else small generated cities
+DATA, SOURCE, DATA_ORIGIN = course_data(SOURCE)
 UNSEEN = [c for c in DATA if c != SOURCE]
 print(f"source city {SOURCE}; unseen cities {UNSEEN}; data: {DATA_ORIGIN}; torch threads = {n_threads}")
 """)

@@ -65,12 +65,11 @@ from pcm_lite.evaluate import METRICS, markdown_table
 from pcm_lite.experiments import (
     ABLATION_ROWS,
     METRIC_COLUMNS,
-    Plan,
     RunRegistry,
+    course_data,
     evaluate_cities,
     full_plan,
     mean_std,
-    prepare_data,
     quick_plan,
     relative_margin,
     unseen_mean,
@@ -104,14 +103,8 @@ n_threads = set_threads(THREADS)
 if FULL:  # the lite preset's own recipe on the whole split
     TRAIN_SCENARIOS, EPOCHS, BATCH_SIZE, LR = 0, lite().train.epochs, lite().train.batch_size, lite().train.lr
 FIG_DIR = paths.generated_figures_dir()  # git-ignored
-try:
-    DATA = prepare_data(Plan(data="sample"))  # {city: {"train": folder, "test": folder}}
-    DATA_ORIGIN = "the bundled data/sample"
-except FileNotFoundError:  # no bundled sample: small generated cities, cached under paths.cache_dir()
-    DATA = prepare_data(Plan(data="generate", n_train=12, n_test=6, source=SOURCE or None))
-    DATA_ORIGIN = "small generated databases (no data/sample in this copy)"
-SOURCE = SOURCE or next(iter(DATA))
-assert SOURCE in DATA, f"SOURCE = {SOURCE!r} has no data; cities: {sorted(DATA)}"
+# {city: {"train": folder, "test": folder}}: the bundled data/sample, else small generated cities
+DATA, SOURCE, DATA_ORIGIN = course_data(SOURCE)
 UNSEEN = [c for c in DATA if c != SOURCE]
 VARIANT = {(dis, ode): v for dis, ode, v in ABLATION_ROWS}[(USE_DISENTANGLE, USE_ODE)]
 RUN_DIR = paths.cache_dir() / "notebook_runs" / f"09_{VARIANT}_k{K:g}_lambda{LAMBDA_DO:g}_seed{SEED}"
