@@ -160,6 +160,19 @@ def test_gradcheck_of_the_learned_vector_field_float64():
     assert torch.autograd.gradcheck(field, (s,))
 
 
+def _assert_adjoint_matches(ode, cfg, s0, ctx, loss, g_direct):
+    """The same weights under odeint_adjoint: the same loss and gradients (w.r.t. ctx and the parameters)
+    as backprop through the solver; returns the adjoint ODE."""
+    ode_adj = NeuralODE(dataclasses.replace(cfg, ode_adjoint=True), context_dim=2)
+    ode_adj.load_state_dict(ode.state_dict())
+    loss_adj = ode_adj(s0, ctx)[..., :2].pow(2).mean()
+    g_adj = torch.autograd.grad(loss_adj, [ctx, *ode_adj.parameters()])
+    assert torch.allclose(loss, loss_adj, atol=1e-5)
+    for gd, ga in zip(g_direct, g_adj):
+        assert torch.allclose(gd, ga, rtol=1e-2, atol=1e-4)
+    return ode_adj
+
+
 def test_context_conditioning_and_adjoint_gradients():
     torch.manual_seed(7)
     cfg = small_cfg(num_modes=3, ode_hidden=8)
@@ -179,13 +192,7 @@ def test_context_conditioning_and_adjoint_gradients():
     # odeint_adjoint gives the same gradients as backprop through the solver
     loss = a[..., :2].pow(2).mean()
     g_direct = torch.autograd.grad(loss, [ctx, *ode.parameters()])
-    ode_adj = NeuralODE(dataclasses.replace(cfg, ode_adjoint=True), context_dim=2)
-    ode_adj.load_state_dict(ode.state_dict())
-    loss_adj = ode_adj(s0, ctx)[..., :2].pow(2).mean()
-    g_adj = torch.autograd.grad(loss_adj, [ctx, *ode_adj.parameters()])
-    assert torch.allclose(loss, loss_adj, atol=1e-5)
-    for gd, ga in zip(g_direct, g_adj):
-        assert torch.allclose(gd, ga, rtol=1e-2, atol=1e-4)
+    ode_adj = _assert_adjoint_matches(ode, cfg, s0, ctx, loss, g_direct)
     assert ode_adj.nfe_backward > 0 and ode.nfe_backward == 0
 
 
@@ -307,13 +314,7 @@ def test_cubic_path_gradients_and_adjoint():
     assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in g_direct)
     loop = ode.forward_loop(s0, ctx)  # the readable reference field, same solver: same rollout
     assert torch.allclose(loop, ode(s0, ctx), atol=1e-4)
-    ode_adj = NeuralODE(dataclasses.replace(cfg, ode_adjoint=True), context_dim=2)
-    ode_adj.load_state_dict(ode.state_dict())
-    loss_adj = ode_adj(s0, ctx)[..., :2].pow(2).mean()
-    g_adj = torch.autograd.grad(loss_adj, [ctx, *ode_adj.parameters()])
-    assert torch.allclose(loss, loss_adj, atol=1e-5)
-    for gd, ga in zip(g_direct, g_adj):
-        assert torch.allclose(gd, ga, rtol=1e-2, atol=1e-4)
+    ode_adj = _assert_adjoint_matches(ode, cfg, s0, ctx, loss, g_direct)
     assert ode_adj.nfe_backward > 0
 
 
