@@ -93,6 +93,33 @@ def _last_valid(agents0: torch.Tensor, mask0: torch.Tensor) -> tuple[torch.Tenso
     return torch.where(has[:, None], feat, torch.zeros_like(feat)), has
 
 
+def _last_valid_index(mk: torch.Tensor) -> torch.Tensor:
+    """``(B, H)``: the index of the last valid step at or before each step (0 before the first one)."""
+    steps = torch.arange(mk.shape[-1], device=mk.device)
+    return torch.where(mk, steps, torch.full_like(steps, -1)).cummax(dim=-1).values.clamp(min=0)
+
+
+def recent_window(
+    agents0: torch.Tensor, mask0: torch.Tensor, window_s: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """History times and the weights of the last ``window_s`` seconds: ``(t, w)``, each ``(B, H)``.
+
+    ``t`` is the time channel of ``agents0 (B, H, F_A)``, or step index x DT for a sample whose valid times do
+    not increase. ``w`` is 1 at the valid steps (``mask0 (B, H)``) no more than ``window_s`` before the last
+    valid one, else 0. Shared by :func:`estimate_yaw_rate` and :func:`pcm_lite.decoder.kinematic_context`
+    (part of the CTRV baseline of ``notebooks/08_zero_shot_eval.ipynb``).
+    """
+    mk = mask0.bool()  # (B, H)
+    steps = torch.arange(mk.shape[-1], device=mk.device)
+    t = agents0[..., _CH["time"]]  # (B, H)
+    t_held = t.gather(-1, _last_valid_index(mk))
+    started = mk.cummax(dim=-1).values[:, :-1]  # (B, H - 1) a valid step before step k exists
+    bad = (mk[:, 1:] & started & (t[:, 1:] - t_held[:, :-1] <= 1e-6)).any(-1)  # (B,) time not increasing
+    t = torch.where(bad[:, None], steps.to(t) * DT, t)
+    t_last = torch.where(mk, t, torch.full_like(t, -math.inf)).max(dim=-1).values  # (B,)
+    return t, (mk & (t >= t_last[:, None] - window_s - 1e-6)).to(t)
+
+
 def estimate_yaw_rate(
     agents0: torch.Tensor, mask0: torch.Tensor, window_s: float = 1.0, max_yaw_rate: float = MAX_YAW_RATE
 ) -> torch.Tensor:
@@ -103,23 +130,12 @@ def estimate_yaw_rate(
     ``notebooks/08_zero_shot_eval.ipynb``.
     """
     mk = mask0.bool()  # (B, H)
-    B, H = mk.shape
-    steps = torch.arange(H, device=mk.device)
     theta = torch.atan2(agents0[..., _CH["sin_theta"]], agents0[..., _CH["cos_theta"]])  # (B, H)
     # unwrap along the valid steps: hold the last valid heading over gaps, sum the wrapped differences
-    prev = torch.where(mk, steps, torch.full_like(steps, -1)).cummax(dim=-1).values.clamp(min=0)  # (B, H)
-    held = theta.gather(-1, prev)  # (B, H)
+    held = theta.gather(-1, _last_valid_index(mk))  # (B, H)
     d = torch.remainder(held[:, 1:] - held[:, :-1] + math.pi, 2 * math.pi) - math.pi  # (B, H - 1) wrapped
     u = torch.cat([held[:, :1], held[:, :1] + d.cumsum(-1)], dim=-1)  # (B, H) unwrapped heading
-    # time: the time channel, or step index x DT where the valid times are not increasing
-    t = agents0[..., _CH["time"]]  # (B, H)
-    t_held = t.gather(-1, prev)
-    started = mk.cummax(dim=-1).values[:, :-1]  # (B, H - 1) a valid step before step k exists
-    bad = (mk[:, 1:] & started & (t[:, 1:] - t_held[:, :-1] <= 1e-6)).any(-1)  # (B,) time not increasing
-    t = torch.where(bad[:, None], steps.to(t) * DT, t)
-    # the window: valid steps no more than window_s before the last valid one
-    t_last = torch.where(mk, t, torch.full_like(t, -math.inf)).max(dim=-1).values  # (B,)
-    w = (mk & (t >= t_last[:, None] - window_s - 1e-6)).to(t)  # (B, H) weights 0/1
+    t, w = recent_window(agents0, mk, window_s)  # (B, H) each
     n = w.sum(-1)
     t_bar = (w * t).sum(-1) / n.clamp(min=1)
     u_bar = (w * u).sum(-1) / n.clamp(min=1)

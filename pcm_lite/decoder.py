@@ -43,6 +43,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from pcm_lite.batch import AGENT_FEATURES
 from pcm_lite.config import ModelConfig
 from pcm_lite.encoder import POS_SCALE, VEL_SCALE, FeedForward, MultiHeadAttention
 from pcm_lite.neural_ode import NeuralODE
@@ -51,6 +52,7 @@ RHO_LIMIT: float = 0.5  #: rho = RHO_LIMIT * tanh(.) (UniTraj's clip range)
 ODE_CONTEXTS: tuple[str, ...] = ("none", "kinematic")  #: values of ModelConfig.ode_context
 YAW_RATE_SCALE: float = 0.5  #: rad/s; the measured yaw rate enters the ODE MLPs divided by this
 ACCEL_SCALE: float = 3.0  #: m/s^2; the measured acceleration enters the ODE MLPs divided by this
+_AGENT_CH = {n: i for i, n in enumerate(AGENT_FEATURES)}  # channel name -> index of Batch.agents
 
 
 def kinematic_context(agents: torch.Tensor, agents_mask: torch.Tensor, window_s: float = 1.0) -> torch.Tensor:
@@ -59,18 +61,18 @@ def kinematic_context(agents: torch.Tensor, agents_mask: torch.Tensor, window_s:
     ``agents (B, A, H, F_A)``, ``agents_mask (B, A, H)``; the target is agent 0. Channel 0: the least-squares
     yaw rate of the last ``window_s`` seconds (:func:`pcm_lite.baselines.estimate_yaw_rate`, the CTRV
     baseline's estimate) / :data:`YAW_RATE_SCALE`; channel 1: the mean longitudinal acceleration (the
-    ``ax, ay`` channels projected on the heading) over the same valid steps / :data:`ACCEL_SCALE`. Both
+    ``ax, ay`` channels projected on the heading) over the same steps
+    (:func:`pcm_lite.baselines.recent_window`) / :data:`ACCEL_SCALE`. Both
     clipped to [-3, 3]; 0 where the history has no valid step. Introduced in
     notebooks/05_causal_ode_decoder.ipynb.
     """
-    from pcm_lite.baselines import _CH, estimate_yaw_rate
+    from pcm_lite.baselines import estimate_yaw_rate, recent_window
 
     a0, mk = agents[:, 0], agents_mask[:, 0].bool()  # (B, H, F_A), (B, H)
     omega = estimate_yaw_rate(a0, mk, window_s=window_s)  # (B,) rad/s
-    t = a0[..., _CH["time"]]  # (B, H) seconds relative to t_H
-    t_last = torch.where(mk, t, torch.full_like(t, -float("inf"))).max(dim=-1).values  # (B,)
-    w = (mk & (t >= t_last[:, None] - window_s - 1e-6)).to(a0)  # (B, H)
-    a_lon = a0[..., _CH["ax"]] * a0[..., _CH["cos_theta"]] + a0[..., _CH["ay"]] * a0[..., _CH["sin_theta"]]
+    _, w = recent_window(a0, mk, window_s)  # (B, H) weights of the same steps
+    ch = _AGENT_CH
+    a_lon = a0[..., ch["ax"]] * a0[..., ch["cos_theta"]] + a0[..., ch["ay"]] * a0[..., ch["sin_theta"]]
     accel = (w * a_lon).sum(-1) / w.sum(-1).clamp(min=1.0)  # (B,) m/s^2
     ctx = torch.stack([omega / YAW_RATE_SCALE, accel / ACCEL_SCALE], dim=-1)  # (B, 2)
     return torch.nan_to_num(ctx).clamp(-3.0, 3.0)
