@@ -153,7 +153,7 @@ display(Markdown("| (a) | (b) | variant | overrides | parameters | outputs in tr
 # Switching (a) off removes the intervened branch (`traj_do`, `logits_do`) and with it $\mathcal{L}_{do}$; it
 # adds no parameters (the same encoder and decoder run twice). Switching (b) off removes the rollout and
 # replaces the ODE queries by learned query vectors. At inference all four variants run one branch; only (b)
-# changes the cost (Table V, notebook 05).
+# changes the cost (the paper's inference-time comparison, Section IV-H).
 
 # %% [markdown]
 # ## 2. One configuration, end to end
@@ -229,7 +229,7 @@ if RESULTS_JSON:
 #
 # **`pcm-lite reproduce`** runs the whole study in one process and shares training runs where the configuration
 # is identical (the full PCM at $k = 0.5$, $\lambda = 1$ is the zero-shot PCM, the ablation's last row and a
-# point of both sweeps): `--quick` (1 seed, 3 values each of $k$ and $\lambda$, bundled data, about 1-2 minutes on 2 cores)
+# point of both sweeps): `--quick` (1 seed, 3 values each of $k$ and $\lambda$, bundled data, under a minute on 2 cores: the README's Run times)
 # or the full plan (3 seeds for the zero-shot table and the ablation, every sweep point, larger generated
 # cities, about 40 minutes). It writes markdown + CSV tables (`ablation`, `k_sensitivity`, `lambda_sensitivity`,
 # `zero_shot`, ...), figures and `SUMMARY.md`. One table is a diagnosis rather than a paper table: `manoeuvre`
@@ -322,7 +322,7 @@ if sweep_file.is_file():
 if not found:
     print("No results on this machine yet. Make them with\n"
           "  pcm-lite course run --sweep --k 0.2 0.8 --lambdas 0 1   # this notebook, 4 runs (~2 min)\n"
-          "  pcm-lite reproduce --quick                              # every table, 1 seed (~1-2 min)\n"
+          "  pcm-lite reproduce --quick                              # every table, 1 seed (< 1 min)\n"
           "  pcm-lite reproduce                                      # the full plan, 3 seeds (~40 min)\n"
           "and run this cell again.")
 

@@ -404,7 +404,7 @@ print(f"{label}: minFDE6 {np.mean(res['per_sample']['minFDE6']):.2f} m vs CV "
 # nothing about PCM's zero-shot quality -- its rollouts start from the bicycle-model prior of notebook 02, which
 # alone is close to a physics baseline. It only shows that a checkpoint goes through the same pipeline as the
 # baselines. For a real number train with notebook 07 / `pcm-lite train` (or `FULL=True` here) and pass the
-# checkpoint as `CHECKPOINT`; the paper's cross-dataset tables (Section IV-D) compare exactly such rows.
+# checkpoint as `CHECKPOINT`; the paper's cross-dataset tables (Section IV-E) compare exactly such rows.
 
 # %% [markdown]
 # ## 10. Exercises
@@ -491,8 +491,9 @@ def min_ade(traj, target, target_mask):
     # (B, m, T, >=2), (B, T, 2), (B, T) bool -> (B,) minADE over the modes, valid steps only.
     ### BEGIN SOLUTION
     dist = torch.linalg.norm(traj[..., :2] - target[:, None], dim=-1)  # (B, m, T) metres
-    mask = target_mask[:, None].float()  # (B, 1, T)
-    ade = (dist * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)  # (B, m)
+    mask = target_mask[:, None]  # (B, 1, T) bool
+    dist = torch.where(mask, dist, torch.zeros_like(dist))  # not dist * mask: NaN * 0 is NaN
+    ade = dist.sum(-1) / mask.sum(-1).clamp(min=1)  # (B, m)
     return ade.min(dim=1).values
     ### END SOLUTION
 
@@ -536,4 +537,4 @@ print("min_ade OK")
 # - UniTraj (Feng et al., ECCV 2024): the cross-dataset protocol and metrics the paper follows.
 # - The module docstrings of `pcm_lite.data.scenarionet` and `pcm_lite.data.canonical`: the converter variants
 #   this reader handles and the decisions it makes where the format leaves them open.
-# - The paper's Section IV-A/IV-D: nuScenes, nuPlan (Pittsburgh) and WOMD, trained on one and tested on another.
+# - The paper's Section IV-A/IV-E: nuScenes, nuPlan (Pittsburgh) and WOMD, trained on one and tested on another.
