@@ -141,9 +141,10 @@ def test_argument_errors_are_one_line_exit_2(capsys, argv, named):
 
 
 def test_usage_errors_after_parsing_are_one_line_too(capsys, tmp_path, tiny_db):
+    (tmp_path / "empty").mkdir()
     cases = [
         (["train", "--data", tmp_path / "nope"], "nope does not exist"),
-        (["train", "--data", tmp_path], "is not a ScenarioNet database (no dataset_summary.pkl)"),
+        (["train", "--data", tmp_path / "empty"], "holds no ScenarioNet database (no dataset_summary.pkl"),
         (["train", "--data", tiny_db, "--val", tmp_path / "nope"], "--val"),
         (["train"], "give exactly one of --data"),
         (["train", "--data", tiny_db, "--resume", tmp_path / "last.pt"], "does not exist"),

@@ -98,9 +98,11 @@ def test_evaluate_checkpoint_uses_eval_mode_and_cli_writes_files(tiny_db, tmp_pa
 def test_evaluate_rejects_a_folder_that_is_not_a_database(tmp_path, capsys):
     from pcm_lite.cli.main import main
 
-    code = main(["evaluate", "--baseline", "cv", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
+    (tmp_path / "empty").mkdir()
+    empty = str(tmp_path / "empty")
+    code = main(["evaluate", "--baseline", "cv", "--data", empty, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
-    assert code == 2 and "is not a ScenarioNet database (no dataset_summary.pkl)" in err
+    assert code == 2 and "holds no ScenarioNet database (no dataset_summary.pkl and no sd_*.pkl" in err
     code = main(["evaluate", "--baseline", "cv", "--data", str(tmp_path / "nope"), "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.endswith("-- check the path (pcm-lite make-data writes a synthetic database)")

@@ -7,7 +7,8 @@
 * :class:`HelpFormatter` -- ``--help`` shows every option's default.
 * :func:`positive_int`, :func:`positive_float`, :func:`nonnegative_float`, :func:`open_unit_float` --
   ``type=`` converters that refuse what makes no sense.
-* :func:`check_database` -- "does not exist" / "is not a folder" / "is not a ScenarioNet database".
+* :func:`check_database` -- "does not exist" / "is not a folder" / "holds no ScenarioNet database" (a
+  database, a summary-less folder of ``sd_*.pkl`` and a parent of databases are all accepted).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from pcm_lite.data.canonical import ScenarioFormatError
+from pcm_lite.data.scenarionet import MissingScenarioFilesError, NoDatabaseError, resolve_databases
 
 
 class CLIError(Exception):
@@ -62,6 +64,8 @@ def describe(exc: BaseException, command: str = "") -> tuple[str, str]:
     hint = getattr(exc, "hint", None)
     if isinstance(hint, str) and hint:
         return str(exc), hint
+    if isinstance(exc, MissingScenarioFilesError):
+        return exc.what, "pass --skip-missing to skip and count the missing files"
     if isinstance(exc, FileNotFoundError):
         return _os_what(exc), "check the path"
     if isinstance(exc, PermissionError):
@@ -161,16 +165,44 @@ def open_unit_float(text: str) -> float:
 # ------------------------------------------------------------------------------------------------------------
 # paths
 # ------------------------------------------------------------------------------------------------------------
-def check_database(flag: str, folder: str | Path, hint: str = "") -> Path:
-    """``folder`` as a Path if it is a ScenarioNet database (has ``dataset_summary.pkl``), else a
-    :class:`CLIError` that says whether it does not exist, is not a folder or is not a database."""
+def check_database(flag: str, folder: str | Path, hint: str = "", announce: bool = True) -> Path:
+    """``folder`` as a Path if it holds ScenarioNet data, else a :class:`CLIError` that says whether it does
+    not exist, is not a folder or holds no database.
+
+    Every command accepts the same folders (:func:`pcm_lite.data.scenarionet.resolve_databases`): a database
+    (merged ones too), a folder of ``sd_*.pkl`` files without ``dataset_summary.pkl``, or a parent of several
+    databases. For a parent, ``announce`` prints the databases found below it, one line.
+    """
     p = Path(folder)
     if not p.exists():
         raise CLIError(f"{flag} {p} does not exist",
                        hint or "check the path (pcm-lite make-data writes a synthetic database)")
     if not p.is_dir():
-        raise CLIError(f"{flag} {p} is not a folder", "give the folder that holds dataset_summary.pkl")
-    if not (p / "dataset_summary.pkl").is_file():
-        raise CLIError(f"{flag} {p} is not a ScenarioNet database (no dataset_summary.pkl)",
-                       "give a folder written by ScenarioNet or by pcm-lite make-data")
+        raise CLIError(f"{flag} {p} is not a folder",
+                       "give a ScenarioNet database folder (dataset_summary.pkl or sd_*.pkl files) or a "
+                       "folder of databases")
+    try:
+        dbs = resolve_databases(p)
+    except NoDatabaseError:
+        raise CLIError(f"{flag} {p} holds no ScenarioNet database (no dataset_summary.pkl and no sd_*.pkl "
+                       "files in it or below it)",
+                       "give a folder written by ScenarioNet or by pcm-lite make-data, or a folder of them"
+                       ) from None
+    if announce and dbs != [p]:
+        names = ", ".join(_relative(db, p) for db in dbs)
+        plural = "s" if len(dbs) != 1 else ""
+        print(f"{flag} {p}: {len(dbs)} ScenarioNet database{plural}: {names}", flush=True)
     return p
+
+
+def _relative(db: Path, root: Path) -> str:
+    """``db`` relative to ``root`` (``.`` for ``root`` itself)."""
+    try:
+        return str(db.relative_to(root)) or "."
+    except ValueError:
+        return str(db)
+
+
+def missing_files_error(exc: MissingScenarioFilesError) -> CLIError:
+    """The command-line form of a summary that lists files the disk lacks: names ``--skip-missing``."""
+    return CLIError(exc.what, "pass --skip-missing to skip and count the missing files")

@@ -1,4 +1,7 @@
-"""``pcm-lite inspect DIR [--plot [PATH]]``: counts of a ScenarioNet database, and optionally one drawn scene.
+"""``pcm-lite inspect DIR [--plot [PATH]]``: counts of ScenarioNet databases, and optionally one drawn scene.
+
+``DIR`` is what every command accepts: a database, a folder of ``sd_*.pkl`` files without a summary, or a
+folder of databases (each is reported, then a total line).
 
 Prints the number of scenarios, agents by type, scenario lengths (min / median / max steps), map features by
 type, the agents the files mark as predictable (``tracks_to_predict``), datasets and cities, plus what was
@@ -16,12 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from pcm_lite import paths
-from pcm_lite.cli.common import CLIError, positive_int
+from pcm_lite.cli.common import CLIError, check_database, missing_files_error, positive_int
 from pcm_lite.data.canonical import ScenarioFormatError, canonicalize
 from pcm_lite.data.scenarionet import (
+    MissingScenarioFilesError,
     MissingScenarioFilesWarning,
     read_dataset_summary,
     read_scenario,
+    resolve_databases,
     scenario_path,
 )
 from pcm_lite.data.viz import plot_scenario
@@ -31,7 +36,9 @@ HELP = "print counts of a ScenarioNet folder (agents, steps, map, targets, citie
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``DIR``, ``--plot [PATH]``, ``--scene``, ``--skip-missing``, ``--limit``, ``--no-progress``."""
-    parser.add_argument("folder", metavar="DIR", help="a ScenarioNet database (merged databases too)")
+    parser.add_argument("folder", metavar="DIR",
+                        help="a ScenarioNet database (merged ones too), a folder of sd_*.pkl files without a "
+                             "summary, or a folder of databases (each is reported, then the total)")
     parser.add_argument("--plot", nargs="?", const="", default=None, metavar="PATH",
                         help="draw one scene to PATH (default: no drawing; --plot alone: "
                              "figures/generated/inspect_<scenario id>.png)")
@@ -40,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-missing", action="store_true",
                         help="skip (and count) files that the summary lists but the disk lacks")
     parser.add_argument("--limit", type=positive_int, default=None,
-                        help="read only the first N scenario files (default: all)")
+                        help="read only the first N scenario files of each database (default: all)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -147,23 +154,36 @@ def save_scene_plot(scenario, path: str | Path | None = None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print the counts; with ``--plot`` also draw the chosen scene. Returns 1 if any file failed to load."""
+    """Print the counts (per database, then a total when DIR holds several); with ``--plot`` also draw the
+    chosen scene. Returns 1 if any file failed to load."""
     folder = Path(args.folder)
-    if not folder.exists():
-        raise CLIError(f"{folder} does not exist", "check the path (pcm-lite make-data writes a database)")
-    if not folder.is_dir():
-        raise CLIError(f"{folder} is not a folder", "give the ScenarioNet database folder")
-    try:
-        stats = collect_stats(folder, skip_missing=args.skip_missing, limit=args.limit,
-                              keep=args.scene if args.plot is not None else None,
-                              progress=not args.no_progress)
-    except FileNotFoundError as exc:  # files listed in the summary but not on disk
-        what = str(exc).split("; pass skip_missing")[0]
-        raise CLIError(what, "pass --skip-missing to skip and count the missing files") from None
-    print(format_stats(stats))
+    check_database("DIR", folder, hint="check the path (pcm-lite make-data writes a database)",
+                   announce=False)
+    databases = resolve_databases(folder)
+    keep = args.scene if args.plot is not None else None
+    everything = []
+    for db in databases:
+        try:
+            stats = collect_stats(db, skip_missing=args.skip_missing, limit=args.limit, keep=keep,
+                                  progress=not args.no_progress)
+        except MissingScenarioFilesError as exc:  # files listed in the summary but not on disk
+            raise missing_files_error(exc) from None
+        everything.append(stats)
+        print(format_stats(stats) + ("\n" if len(databases) > 1 else ""))
+    if len(databases) > 1:
+        print(format_total(folder, everything))
     if args.plot is not None:
-        if stats["scenario"] is None:
+        scene = next((s["scenario"] for s in everything if s["scenario"] is not None), None)
+        if scene is None:
             raise CLIError(f"no readable scene {args.scene!r} to plot in {folder}",
                            "give --scene an index below the number of scenarios read, or a scenario id")
-        print(f"figure: {save_scene_plot(stats['scenario'], args.plot or None)}")
-    return 1 if stats["errors"] else 0
+        print(f"figure: {save_scene_plot(scene, args.plot or None)}")
+    return 1 if any(s["errors"] for s in everything) else 0
+
+
+def format_total(folder: str | Path, stats: list[dict]) -> str:
+    """One line for a folder of several databases: how many, and the scenarios read of those listed."""
+    read, listed = sum(s["read"] for s in stats), sum(s["listed"] for s in stats)
+    failed, missing = sum(len(s["errors"]) for s in stats), sum(len(s["missing"]) for s in stats)
+    return (f"{folder}: {len(stats)} ScenarioNet databases, {read} scenarios read of {listed} listed"
+            f" ({failed} failed, {missing} missing)")

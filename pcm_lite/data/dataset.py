@@ -50,7 +50,7 @@ from pcm_lite.data import features
 from pcm_lite.data.batch import F_A, F_M, Batch
 from pcm_lite.data.canonical import ScenarioFormatError, canonicalize
 from pcm_lite.data.limits import DEFAULT_LIMITS, ReadLimits
-from pcm_lite.data.scenarionet import read_dataset_summary, read_scenario, scenario_path
+from pcm_lite.data.scenarionet import read_dataset_summary, read_scenario, resolve_databases, scenario_path
 from pcm_lite.data.testing import random_batch
 from pcm_lite.utils import atomic_write_bytes
 
@@ -261,7 +261,9 @@ def _drop_duplicates(shard: dict, seen: dict[str, str]) -> list[dict]:
 class ScenarioDataset(Dataset):
     """Agent-centric samples (dicts, keys :data:`FIELDS` + ``"meta"``) of every target in ScenarioNet folders.
 
-    ``folders``: a path or a list of paths to ScenarioNet databases (merged ones too). ``cfg``: the
+    ``folders``: a path or a list of paths, each a ScenarioNet database (merged ones too), a folder of
+    ``sd_*.pkl`` files without a summary, or a parent of several databases
+    (:func:`pcm_lite.data.scenarionet.resolve_databases`; :attr:`folders` lists the databases). ``cfg``: the
     :class:`pcm_lite.config.FeatureConfig` (default lite sizes). ``cache``: load/store preprocessed shards
     (see the module docstring); ``False`` featurises in memory without touching the disk. ``shard_size``:
     scenario files per cache shard. ``verbose``: a tqdm bar while featurising and the :meth:`report` printed
@@ -280,7 +282,8 @@ class ScenarioDataset(Dataset):
 
         if isinstance(folders, (str, os.PathLike)):
             folders = [folders]
-        self.folders = [Path(f).expanduser().resolve() for f in folders]
+        # the databases each folder stands for: itself, a summary-less sd_*.pkl folder, a parent of several
+        self.folders = [db.resolve() for db in resolve_databases([Path(f).expanduser() for f in folders])]
         self.cfg = cfg if cfg is not None else FeatureConfig()
         self.limits = limits if limits is not None else DEFAULT_LIMITS
         self.skipped: Counter = Counter()

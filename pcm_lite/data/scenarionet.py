@@ -39,10 +39,11 @@ from pcm_lite.data.scenario import Scenario
 from pcm_lite.utils import atomic_write_bytes
 
 __all__ = [
-    "ALLOWED_GLOBALS", "MAPPING_FILE", "SUMMARY_FILE", "MissingScenarioFilesWarning", "RestrictedUnpickler",
-    "ScenarioFormatError", "UnsafePickleError", "canonicalize", "export_file_name", "find_databases",
-    "is_scenario_file", "iter_scenarios", "load_scenario", "missing_files", "read_bytes",
-    "read_dataset_summary", "read_scenario", "safe_load", "scenario_path", "write_dataset",
+    "ALLOWED_GLOBALS", "MAPPING_FILE", "SUMMARY_FILE", "MissingScenarioFilesError",
+    "MissingScenarioFilesWarning", "NoDatabaseError", "RestrictedUnpickler", "ScenarioFormatError",
+    "UnsafePickleError", "canonicalize", "export_file_name", "find_databases", "is_scenario_file",
+    "iter_scenarios", "load_scenario", "missing_files", "read_bytes", "read_dataset_summary", "read_scenario",
+    "resolve_databases", "safe_load", "scenario_path", "write_dataset",
 ]
 
 SUMMARY_FILE = "dataset_summary.pkl"
@@ -151,8 +152,27 @@ class MissingScenarioFilesWarning(UserWarning):
     """Files listed in ``dataset_summary.pkl`` that are not on disk were skipped; ``.missing`` lists them."""
 
     def __init__(self, message: str, missing: list[str]) -> None:
+        """Keep the message and the list of missing file names."""
         super().__init__(message)
         self.missing = missing
+
+
+class MissingScenarioFilesError(FileNotFoundError):
+    """Files listed in ``dataset_summary.pkl`` are not on disk (and ``skip_missing`` was off).
+
+    ``folder`` is the database, ``missing`` the absent file names, ``what`` the message without the advice
+    (a command-line tool adds its own flag, e.g. ``--skip-missing``; the library's message names the
+    ``skip_missing=True`` parameter).
+    """
+
+    def __init__(self, folder, missing: list[str], what: str) -> None:
+        """Keep the folder, the missing names and the message without the library's advice."""
+        super().__init__(f"{what}; pass skip_missing=True to skip and count them")
+        self.folder, self.missing, self.what = Path(folder), list(missing), what
+
+
+class NoDatabaseError(FileNotFoundError):
+    """A folder that exists but holds no ScenarioNet database at or below it (:func:`resolve_databases`)."""
 
 
 def is_scenario_file(name: str) -> bool:
@@ -253,10 +273,9 @@ def read_dataset_summary(
                                           file=str(mapping_path), key=str(name))
         missing = missing_files(folder, summary, mapping)
         if missing and not skip_missing:
-            raise FileNotFoundError(
-                f"{folder}: {len(missing)} scenario file(s) listed in {SUMMARY_FILE} are not on disk, e.g. "
-                f"{scenario_path(folder, mapping, missing[0])}; pass skip_missing=True to skip and count them"
-            )
+            raise MissingScenarioFilesError(
+                folder, missing, f"{folder}: {len(missing)} scenario file(s) listed in {SUMMARY_FILE} are "
+                f"not on disk, e.g. {scenario_path(folder, mapping, missing[0])}")
         if missing:
             shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
             warnings.warn(
@@ -345,6 +364,32 @@ def find_databases(root: str | os.PathLike) -> list[Path]:
             found.append(folder)  # scenario files without a summary (it is rebuilt from their names)
         todo += reversed([p for p in entries if p.is_dir() and not p.name.startswith(".")])
     return sorted(found)
+
+
+def resolve_databases(folders: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
+    """The ScenarioNet databases that one folder or a list of folders stands for, in order, each once.
+
+    The one reader of every command and notebook: each folder may be a database (``dataset_summary.pkl``,
+    merged ones too), a folder of ``sd_*.pkl`` files without a summary, or a parent of several databases
+    (``nuscenes/nuscenes_0 ... nuscenes_4``); :func:`find_databases` lists what is at or below it. A folder
+    given twice, or reached from two given folders, is listed once. A path that does not exist raises
+    ``FileNotFoundError``, a file ``NotADirectoryError``, and a folder without any database
+    :class:`NoDatabaseError` naming it.
+    """
+    if isinstance(folders, (str, os.PathLike)):
+        folders = [folders]
+    out: list[Path] = []
+    seen: set[Path] = set()
+    for folder in folders:
+        found = find_databases(folder)
+        if not found:
+            raise NoDatabaseError(f"{folder}: no ScenarioNet database at or below this folder (no "
+                                  f"{SUMMARY_FILE} and no sd_*.pkl scenario files)")
+        for db in found:
+            if db.resolve() not in seen:
+                seen.add(db.resolve())
+                out.append(db)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------
