@@ -78,6 +78,123 @@ def show_source(obj) -> None:
     display(Code(f"# {where}\n{src}", language="python"))
 
 
+class PackageCallError(AssertionError):
+    """Raised by a package function that :func:`forbid` switched off: the exercise is to write it."""
+
+
+def _forbidden_targets(obj) -> list:
+    """The plain functions behind ``obj``: a function or method itself, or every method a class defines."""
+    if isinstance(obj, type):
+        return [inspect.unwrap(v) for k, v in vars(obj).items()
+                if inspect.isfunction(v) and k not in ("__init__", "extra_repr")]
+    target = inspect.unwrap(obj.fget if isinstance(obj, property) else obj)
+    target = getattr(target, "__func__", target)  # a bound method -> its function
+    if not inspect.isfunction(target):
+        raise TypeError(f"forbid: {obj!r} is not a Python function, method or class")
+    return [target]
+
+
+def _refuse(*args, **kwargs):  # its code replaces a forbidden function's while forbid() is active
+    code = __import__("sys")._getframe().f_code  # co_filename / co_qualname: the forbidden function's
+    raise __import__("pcm_lite.utils").utils.PackageCallError(
+        f"your code calls {code.co_filename}.{code.co_qualname}, which this exercise asks you to write "
+        "yourself (the check switches it off while it runs your code)"
+    )
+
+
+@contextlib.contextmanager
+def forbid(*objs):
+    """Inside the ``with`` block, calling any of ``objs`` raises :class:`PackageCallError`.
+
+    ``objs`` are package functions, methods or classes (a class: every method it defines except
+    ``__init__``). An exercise's check runs the learner's code inside ``forbid(reference)``, so a "solution"
+    that only calls the package's reference fails, however it reaches it (an import, a subclass, a stored
+    reference): the functions' code objects are swapped, not a module attribute.
+    """
+    swapped = []
+    try:
+        for obj in objs:
+            for fn in _forbidden_targets(obj):
+                if fn.__code__.co_freevars:  # a closure: its code cannot be swapped for _refuse's
+                    raise TypeError(f"forbid: cannot switch off {fn.__qualname__} (it is a closure)")
+                swapped.append((fn, fn.__code__))
+                fn.__code__ = _refuse.__code__.replace(
+                    co_name=fn.__name__, co_qualname=fn.__qualname__, co_filename=fn.__module__
+                )
+        yield
+    finally:
+        for fn, code in reversed(swapped):
+            fn.__code__ = code
+
+
+def _outputs(out, name: str) -> dict:
+    """``{label: tensor}`` of a module output: a tensor, a tuple/list of them, or a dict (None is skipped)."""
+    if torch.is_tensor(out):
+        return {name: out}
+    if isinstance(out, dict):
+        items = out.items()
+    elif isinstance(out, (tuple, list)):
+        items = ((f"[{i}]", v) for i, v in enumerate(out))
+    else:
+        raise AssertionError(f"{name}: expected a tensor, tuple or dict of tensors, got {type(out).__name__}")
+    found = {}
+    for k, v in items:
+        if v is not None:
+            found.update(_outputs(v, f"{name}{k}" if str(k).startswith("[") else f"{name}[{k!r}]"))
+    return found
+
+
+def check_module(name: str, mine, reference, *inputs, rtol: float = 1e-5, atol: float = 1e-5,
+                 grads: bool = True, forbidden=()) -> None:
+    """Check a learner's ``nn.Module`` against the package's: same weights in, same outputs and gradients out.
+
+    The ``reference`` module's weights are loaded into ``mine`` (``load_state_dict``, strict), both run on
+    ``inputs`` in eval mode and every output tensor is compared (:func:`check_close`); with ``grads`` the
+    gradient of a random weighting of the outputs is compared parameter by parameter. ``mine`` runs inside
+    :func:`forbid` of ``reference``'s class and of ``forbidden``. Raises ``AssertionError`` naming the
+    missing parameter, the output or the parameter whose gradient differs.
+    """
+    want_keys, have = reference.state_dict(), mine.state_dict()
+    missing = [k for k in want_keys if k not in have]
+    extra = [k for k in have if k not in want_keys]
+    if missing or extra:
+        raise AssertionError(
+            f"{name}: your module's parameters differ from the reference's: missing {missing[:6]}, "
+            f"unexpected {extra[:6]} (name the sub-modules as the exercise says)"
+        )
+    shapes = [(k, tuple(have[k].shape), tuple(v.shape)) for k, v in want_keys.items()
+              if tuple(have[k].shape) != tuple(v.shape)]
+    if shapes:
+        k, got, want = shapes[0]
+        raise AssertionError(f"{name}: parameter {k} has shape {got}, the reference's is {want}")
+    mine.load_state_dict(want_keys)
+    mine.eval()
+    reference.eval()
+    ref_out = _outputs(reference(*inputs), name)
+    with forbid(type(reference), *forbidden):
+        got_out = _outputs(mine(*inputs), name)
+    if set(got_out) != set(ref_out):
+        raise AssertionError(f"{name}: your module returns {sorted(got_out)}, reference {sorted(ref_out)}")
+    for k in ref_out:
+        check_close(f"{k} (output of your module vs the reference)", got_out[k], ref_out[k], rtol, atol)
+    if not grads:
+        return
+    gen = torch.Generator().manual_seed(0)
+    w = {k: torch.randn(v.shape, generator=gen, dtype=v.dtype) for k, v in ref_out.items()
+         if v.is_floating_point()}
+    ref_params = dict(reference.named_parameters())
+    for module, out in ((reference, ref_out), (mine, got_out)):
+        module.zero_grad(set_to_none=True)
+        terms = [(torch.nan_to_num(v) * w[k]).sum() for k, v in out.items() if k in w and v.requires_grad]
+        if terms:
+            sum(terms).backward()
+    for k, p in mine.named_parameters():
+        ref_g = ref_params[k].grad
+        got_g = p.grad if p.grad is not None else torch.zeros_like(p)
+        check_close(f"gradient of {k} (does your forward use this weight as the reference does?)",
+                    got_g, torch.zeros_like(p) if ref_g is None else ref_g, rtol, atol)
+
+
 # ------------------------------------------------------------------------------------------------------------
 # atomic writes: one implementation for checkpoints, logs, the feature cache, databases and course files
 # ------------------------------------------------------------------------------------------------------------

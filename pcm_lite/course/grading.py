@@ -18,8 +18,9 @@ from nbclient.exceptions import CellTimeoutError, DeadKernelError
 from nbformat import NotebookNode
 
 from pcm_lite.course.catalog import CELL_TIMEOUT_S
-from pcm_lite.course.hygiene import exercise_pairs
+from pcm_lite.course.hygiene import exercise_name, exercise_pairs
 from pcm_lite.course.notebook_io import cell_error, load, strip, tags_of
+from pcm_lite.course.shortcuts import SHORTCUTS
 from pcm_lite.course.student import stub_source
 
 
@@ -35,6 +36,9 @@ class ExerciseResult:
     )
     solution_error: str | None = None  #: must be None
     check_error_on_solution: str | None = None  #: must be None
+    name: str = ""  #: what the exercise defines (:func:`pcm_lite.course.hygiene.exercise_name`)
+    shortcut: bool = False  #: a package-calling shortcut (:mod:`pcm_lite.course.shortcuts`) was run
+    check_error_on_shortcut: str | None = None  #: error of the check on the shortcut (must not be None)
 
     @property
     def ok(self) -> bool:
@@ -42,6 +46,7 @@ class ExerciseResult:
         return (
             self.check_cell is not None
             and self.check_error_on_stub is not None
+            and (not self.shortcut or self.check_error_on_shortcut is not None)
             and self.solution_error is None
             and self.check_error_on_solution is None
         )
@@ -69,9 +74,11 @@ class ExerciseReport:
         ]
         for e in self.exercises:
             lines.append(
-                f"  cells {e.solution_cell}/{e.check_cell}: stub -> {e.stub_error or 'no error'}, "
+                f"  cells {e.solution_cell}/{e.check_cell} {e.name}: stub -> {e.stub_error or 'no error'}, "
                 f"check on stub -> {e.check_error_on_stub or 'PASSED (bad)'}, "
-                f"solution -> {e.solution_error or 'ok'}, check -> {e.check_error_on_solution or 'ok'}"
+                + (f"check on the package shortcut -> {e.check_error_on_shortcut or 'PASSED (bad)'}, "
+                   if e.shortcut else "")
+                + f"solution -> {e.solution_error or 'ok'}, check -> {e.check_error_on_solution or 'ok'}"
             )
         lines += [f"  problem: {p}" for p in self.problems]
         return "\n".join(lines)
@@ -84,6 +91,7 @@ def verify_exercises(
     kernel_name: str = "python3",
     cwd: str | os.PathLike | None = None,
     parameters: dict | None = None,
+    shortcuts: dict[int, str] | None = None,
 ) -> ExerciseReport:
     """Prove that every ``check`` cell fails on the student stub and passes with the solution, in one kernel.
 
@@ -93,13 +101,16 @@ def verify_exercises(
     1. the stub (the student version of the solution cell) -- it may raise (NotImplementedError) or not
        (when the region sits inside a ``def``);
     2. the check cell -- it MUST raise, else it does not test the exercise;
-    3. the original solution -- must not raise;
-    4. the check cell again -- must not raise.
+    3. the package shortcut, when the exercise has one (``shortcuts``: solution cell index -> source; default
+       :data:`pcm_lite.course.shortcuts.SHORTCUTS` for the notebook's number), then the check -- it MUST
+       raise: a "solution" that only calls the package's reference does not pass;
+    4. the original solution -- must not raise;
+    5. the check cell again -- must not raise.
 
-    So later cells see the real solution, and the cost is one run of the notebook plus two cells per exercise
-    (rather than one instructor run and one run per exercise). Any other cell that raises is a problem unless
-    tagged ``raises-exception``; execution stops at the first such error (later cells would only cascade).
-    ``parameters`` are injected after the parameters cell, like papermill.
+    So later cells see the real solution, and the cost is one run of the notebook plus four to six cells per
+    exercise (rather than one instructor run and one run per exercise). Any other cell that raises is a
+    problem unless tagged ``raises-exception``; execution stops at the first such error (later cells would
+    only cascade). ``parameters`` are injected after the parameters cell, like papermill.
     """
     nb_path = Path(nb_path)
     nb = strip(load(nb_path))
@@ -114,6 +125,9 @@ def verify_exercises(
     pairs = dict(exercise_pairs(nb))
     if not pairs:
         report.problems.append("no solution cells")
+    if shortcuts is None:
+        shortcuts = {i: SHORTCUTS[key] for i in pairs
+                     if (key := (nb_path.name[:2], exercise_name(nb.cells[i].source))) in SHORTCUTS}
     checks = {c: s for s, c in pairs.items() if c is not None}
     client = NotebookClient(
         nb,
@@ -135,7 +149,8 @@ def verify_exercises(
                 if cell.cell_type != "code" or i in checks:
                     continue  # check cells run with their solution
                 if i in pairs:
-                    res = ExerciseResult(solution_cell=i, check_cell=pairs[i])
+                    res = ExerciseResult(solution_cell=i, check_cell=pairs[i],
+                                         name=exercise_name(cell.source), shortcut=i in shortcuts)
                     report.exercises.append(res)
                     stub = copy.deepcopy(cell)
                     stub.source = stub_source(cell.source)
@@ -151,6 +166,17 @@ def verify_exercises(
                             f"cell {res.check_cell}: check PASSES on the stub of cell {i} "
                             "(does it test a name defined before the exercise?)"
                         )
+                    if res.shortcut:
+                        cheat = copy.deepcopy(cell)
+                        cheat.source = shortcuts[i]
+                        run(cheat, i)
+                        res.check_error_on_shortcut = run(check, res.check_cell)
+                        if res.check_error_on_shortcut is None:
+                            report.problems.append(
+                                f"cell {res.check_cell}: check PASSES when the solution only calls the "
+                                "package (run the learner's code inside utils.forbid(...)): "
+                                f"{shortcuts[i][:80]!r}"
+                            )
                     res.solution_error = run(cell, i)
                     if res.solution_error:
                         report.problems.append(f"cell {i}: solution raises {res.solution_error}")

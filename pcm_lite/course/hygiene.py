@@ -18,6 +18,7 @@ import nbformat
 from nbformat import NotebookNode
 
 from pcm_lite.course.notebook_io import load, tags_of
+from pcm_lite.course.shortcuts import REFERENCES
 
 #: Cell tags in use. Any other tag is reported by :func:`hygiene_problems` (typos: "solutions").
 TAGS: tuple[str, ...] = ("parameters", "solution", "check", "instructor", "raises-exception", "hide-input")
@@ -50,7 +51,10 @@ CHECKS: tuple[str, ...] = (
     "network",
     "private",
     "pasted",
+    "leaks",
 )
+#: solution lines shorter than this (whitespace removed) may repeat earlier code by chance (``return out``)
+MIN_LEAK_CHARS = 16
 _NETWORK_NAMES = {"urllib", "urllib2", "urllib3", "requests", "httpx", "http", "socket", "ftplib", "aiohttp"}
 _SHELL_NETWORK_RE = re.compile(r"^\s*[!%]+\s*(pip|conda|mamba|wget|curl|git\s+clone|apt)", re.MULTILINE)
 
@@ -293,6 +297,62 @@ def pasted_source_problems(nb: NotebookNode) -> list[str]:
     return found
 
 
+def exercise_name(source: str) -> str:
+    """The name an exercise defines: its cell's first ``def`` / ``class``, else the first name assigned in
+    the solution region (``""`` if none)."""
+    body = "\n".join(ln for ln in source.split("\n") if BEGIN_SOLUTION not in ln and END_SOLUTION not in ln)
+    try:
+        tree = ast.parse(_without_magics(body))
+    except SyntaxError:
+        return ""
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            return node.name
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name):
+            return node.targets[0].id
+    return ""
+
+
+def _solution_lines(source: str, inside: bool = True) -> list[str]:
+    """The code lines inside (or outside) the solution regions of ``source``, whitespace and comments gone."""
+    out, now = [], False
+    for line in source.split("\n"):
+        if BEGIN_SOLUTION in line:
+            now = True
+        elif END_SOLUTION in line:
+            now = False
+        elif now == inside:
+            code = re.sub(r"\s+", "", line.split("  #")[0] if "  #" in line else line)
+            if code and not code.startswith("#"):
+                out.append(code)
+    return out
+
+
+def leak_problems(nb: NotebookNode, number: str = "") -> list[str]:
+    """Answers that stand before their exercise: a solution line in an earlier code cell, or a
+    ``show_source`` of the package code the exercise asks for (:data:`pcm_lite.course.shortcuts.REFERENCES`)
+    before it. Earlier solution regions do not count (learners see stubs there).
+    """
+    found = []
+    for si, _ in exercise_pairs(nb):
+        name = exercise_name(nb.cells[si].source)
+        lines = [ln for ln in _solution_lines(nb.cells[si].source) if len(ln) >= MIN_LEAK_CHARS]
+        refs = REFERENCES.get((number, name), ())
+        for j, cell in enumerate(nb.cells[:si]):
+            if cell.cell_type != "code":
+                continue
+            earlier = set(_solution_lines(cell.source, inside=False))
+            for ln in lines:
+                if ln in earlier:
+                    found.append(f"cell {si} ({name}): its solution line {ln!r} already stands in cell {j}")
+            for ref in refs:
+                if re.search(rf"show_source\(\s*([\w.]+\.)?{re.escape(ref)}\b", cell.source):
+                    found.append(f"cell {si} ({name}): cell {j} shows the package's {ref} before the "
+                                 "exercise (show it after the check)")
+    return found
+
+
 # ------------------------------------------------------------------------------------------------------------
 # All checks of one notebook
 # ------------------------------------------------------------------------------------------------------------
@@ -306,8 +366,8 @@ def hygiene_problems(path: str | os.PathLike) -> dict[str, list[str]]:
     comment each, declares SEED and FULL), ``setup`` (seed_everything and set_threads called after it),
     ``exercises`` (>= 2; delimiters; each followed by a check cell with messages), ``title`` (first cell
     names the goals, prerequisites, paper section and run time), ``ending`` (summary and further reading),
-    ``network`` (:func:`network_problems`), ``private`` (:func:`private_name_problems`) and ``pasted``
-    (:func:`pasted_source_problems`). The keys are :data:`CHECKS`.
+    ``network`` (:func:`network_problems`), ``private`` (:func:`private_name_problems`), ``pasted``
+    (:func:`pasted_source_problems`) and ``leaks`` (:func:`leak_problems`). The keys are :data:`CHECKS`.
     """
     path = Path(path)
     out: dict[str, list[str]] = {k: [] for k in CHECKS}
@@ -391,5 +451,6 @@ def hygiene_problems(path: str | os.PathLike) -> dict[str, list[str]]:
             out["ending"].append(f"no markdown heading containing {heading!r}")
     out["private"] = private_name_problems(nb)
     out["pasted"] = pasted_source_problems(nb)
+    out["leaks"] = leak_problems(nb, path.name[:2])
     return out
 
