@@ -29,7 +29,8 @@
 # - read an error-vs-cost plot: order of convergence, function evaluations (nfe), adaptive tolerances;
 # - explain how `pcm_lite.model.neural_ode.NeuralODE` learns $(\dot\theta_i, \dot v_i)$ for $m$ modes at once, and why
 #   its outputs are bounded;
-# - fit the learned rows to trajectories by backprop through `torchdiffeq.odeint`.
+# - fit the learned rows to trajectories by backprop through the solver's steps;
+# - write the learned rows as an `nn.Module` and check it with the package's weights.
 #
 # **Prerequisites**: notebook 00; derivatives, a first PyTorch training loop (`loss.backward()`, `optimizer.step()`).
 # Notebook 01 is useful for the recorded tracks but not required.
@@ -66,7 +67,7 @@ from pcm_lite.physics.kinematics import (
     rk4_step,
     rollout,
 )
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, check_module, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED = 0  # random seed (network initialisation, generated tracks, noise)
@@ -77,12 +78,12 @@ YAW_RATE = 0.5  # rad/s, yaw rate of the analytic circle test: radius V0 / YAW_R
 DATA_SOURCE = "auto"  # "auto": recorded tracks if a database is found, else "control_law"; or "recorded"
 DATA_DIR = ""  # a ScenarioNet database to take tracks from ("" = the first city of data/sample, train split)
 FIT_TRACKS = 64  # number of vehicle tracks to fit
-FIT_ITERS = 100  # Adam steps of backprop through odeint
+FIT_ITERS = 100  # Adam steps of backprop through the solver
 FIT_MODES = 6  # m of the fitted NeuralODE (best-of-m loss), as in both presets
 FIT_HIDDEN = 32  # width of each dynamics MLP (paper: 200)
 FIT_HORIZON_S = 3.0  # seconds of each track that are fitted (paper horizon: 6 s)
 FIT_DT = 0.2  # s, RK4 step and output spacing during the fit
-FIT_METHOD = "rk4"  # torchdiffeq solver for the fit: "rk4", "euler" or "dopri5"
+FIT_METHOD = "rk4"  # solver for the fit: "rk4", "euler" or "dopri5" (dopri5: torchdiffeq)
 LR = 0.01  # Adam learning rate
 
 # %%
@@ -273,6 +274,14 @@ print(f"end-point error at dt = {DT_COARSE} s: Euler {euler_end:.2f} m, RK4 {rk4
 #   error stays below `atol + rtol * |s|`. We give it tolerances $10^{-2} \dots 10^{-9}$ and count the calls.
 #
 # `torchdiffeq` calls the field as `func(t, s)`, so we wrap it with a counter.
+#
+# **Predict, then run.** Euler with 60 steps of 0.1 s and RK4 with 12 steps of 0.5 s cost about the same (60 and
+# 48 evaluations). Which one ends closer to the exact circle after 6 s, and by roughly how much?
+
+# %% tags=["instructor"]
+# **Answer.** RK4, by orders of magnitude: its error shrinks like $\Delta t^4$, Euler's like $\Delta t$. On the
+# table below, Euler at nfe 48-96 is metres off while RK4 at nfe 48 is within centimetres. That is why the lite
+# preset takes RK4 steps of 0.5 s (48 evaluations) rather than 60 Euler steps.
 
 # %%
 def fixed_step_errors(method, steps):
@@ -452,6 +461,21 @@ show_source(native_steps)
 # $\dot\theta_i = 0.25\,\dot\theta_{max} \cdot \mathrm{linspace}(-1, 1, m)_i$ and accelerates at
 # $\pm 0.1\,a_{max}$ (alternating) -- a fan of arcs. Below: the lite preset's `NeuralODE` ($m$ = 6, width 64, RK4
 # with $\Delta t$ = 0.5 s, cubic outputs every 0.1 s), untrained, from two initial states.
+#
+# **The rollouts depend on the speed alone.** PCM predicts in the target's own frame, where the state at $t_H$ is
+# always $(0, 0, 0, v)$, and the ODE sees nothing but the state (the paper's $\mathrm{MLP}_i(x_i, y_i, \theta_i,
+# v_i)$): no map, no neighbours. So two cars at the same speed get the same $m$ rollouts, wherever they are;
+# the scene enters only later, in the decoder's attention (notebook 05). `ModelConfig.ode_context = "kinematic"`
+# (off by default) also hands the MLPs the measured yaw rate and acceleration.
+#
+# **Predict, then run.** The two states below differ only in speed (10 and 4 m/s). Will the slow car's fan be the
+# fast car's fan scaled down, the same turn rates on shorter arcs, or something else?
+
+# %% tags=["instructor"]
+# **Answer.** Not just scaled: the MLPs read $v/10$ as an input, so their turn rates and accelerations differ with
+# the speed (the printout shows the first state's), and braking fades out near standstill. Before training the
+# per-mode biases dominate, so both fans look alike, but the slow car's arcs are shorter and curl relatively more:
+# the same yaw rate over a shorter distance.
 
 # %%
 cfg = ModelConfig()  # the lite preset: m = 6, ode_hidden = 64, ode_layers = 3, rk4 with ode_step = 0.5 s
@@ -523,8 +547,9 @@ print(f"the fast car's modes end between y = {float(end_y.min()):.1f} m and {flo
 # ## 6. Fitting the learned rows to trajectories: backprop through the solver
 #
 # **Idea.** The solver is made of differentiable torch operations, so `loss.backward()` flows through every RK4
-# step back into the MLP weights $\phi$ (`torchdiffeq.odeint` keeps the graph; `ModelConfig.ode_adjoint = True`
-# would use the memory-light adjoint method instead). We fit a small `NeuralODE` to vehicle tracks:
+# step back into the MLP weights $\phi$. The default backend (`ode_backend = "native"`, section 4) is plain torch, so
+# autograd keeps the graph of every step; `torchdiffeq.odeint` is used only for dopri5 or `ode_backend =
+# "torchdiffeq"`, where `ModelConfig.ode_adjoint = True` would use the memory-light adjoint method instead). We fit a small `NeuralODE` to vehicle tracks:
 #
 # * **the data**: with `DATA_SOURCE = "auto"` the tracks are recorded ones -- the prediction targets of a
 #   ScenarioNet database, cut out by `pcm_lite.data.dataset.ScenarioDataset` (notebook 01) in the target's own frame,
@@ -735,11 +760,12 @@ g_ex = torch.Generator().manual_seed(1)
 s_ex = torch.randn(5, 4, generator=g_ex, dtype=torch.float64)
 s_ex[:, 3] += 8.0  # speeds around 8 m/s
 f_ex = lambda s: bicycle_field(s, -0.3 * s[..., 1] - torch.sin(s[..., 2]), 0.5 * (10.0 - s[..., 3]))
-got = my_rk4_step(f_ex, s_ex, 0.3)
+want = rk4_step(f_ex, s_ex, 0.3)
+with forbid(rk4_step, rollout):  # your step must not call the package's
+    got = my_rk4_step(f_ex, s_ex, 0.3)
 assert got.shape == s_ex.shape, f"a step keeps the state's shape {tuple(s_ex.shape)}, got {tuple(got.shape)}"
 assert not torch.allclose(got, euler_step(f_ex, s_ex, 0.3)), "this is an Euler step: RK4 needs k1..k4"
-check_close("my_rk4_step vs pcm_lite.physics.kinematics.rk4_step", got, rk4_step(f_ex, s_ex, 0.3), rtol=1e-10,
-            atol=1e-10)
+check_close("my_rk4_step vs pcm_lite.physics.kinematics.rk4_step", got, want, rtol=1e-10, atol=1e-10)
 print("my_rk4_step OK")
 
 # %% [markdown]
@@ -779,7 +805,8 @@ s0_ex = torch.tensor([[1.0, -2.0, 0.4, 9.0], [0.0, 3.0, -1.0, 5.0], [2.0, 0.0, 2
                      dtype=torch.float64)  # (3, 4)
 w_ex = torch.tensor([0.5, -0.3, 0.0], dtype=torch.float64)  # the last one drives straight
 t_ex = 0.1 * torch.arange(1, 61, dtype=torch.float64)  # (60,)
-got = arc_exact(s0_ex, w_ex, t_ex)
+with forbid(rollout, rk4_step):  # the exact formula, not a numerical solve
+    got = arc_exact(s0_ex, w_ex, t_ex)
 assert got.shape == (3, 60, 2), f"expected (..., n, 2) = (3, 60, 2), got {tuple(got.shape)}"
 assert torch.isfinite(got).all(), "yaw rate 0 must give a straight line, not NaN/inf (see the sinc hint)"
 ref = rollout(lambda s: bicycle_field(s, w_ex, 0.0), s0_ex, 0.01, 600, "rk4")[:, 9::10, :2]  # (3, 60, 2)
@@ -825,6 +852,37 @@ assert not torch.allclose(got_vdot, a_ex), "braking must fade out near standstil
 check_close("v_dot with the braking gate",
             got_vdot, torch.where(a_ex < 0, a_ex * torch.tanh(s_ex[..., 3].clamp(min=0) / dyn.v_eps), a_ex))
 print("bounded_controls OK")
+
+# %% [markdown]
+# **Exercise 4 -- the learned rows as a module.** Write the `forward` of `MyModeDynamics`, a subclass of the
+# package's `ModeDynamics` that keeps its weights (`self.mlp`, a `BatchedMLP`) and its helper `self.features`:
+# from states `s` `(B, m, 4)` compute the normalised inputs `(B, m, 5)`, run all $m$ MLPs at once
+# (`self.mlp` takes `(m, N, in)`: put the modes first, then back), and turn the raw outputs into
+# `(theta_dot, v_dot)` with your `bounded_controls` and `self.max_yaw_rate`, `self.max_accel`, `self.v_eps`.
+# The check loads the weights of a package `ModeDynamics` into yours (`load_state_dict`) and compares the outputs
+# and the gradients of every weight; `ModeDynamics.forward` is switched off while yours runs.
+
+# %% tags=["solution"]
+class MyModeDynamics(ModeDynamics):
+    def forward(self, s, context=None, batched=True):
+        # s (B, m, 4) -> (theta_dot (B, m), v_dot (B, m))
+        ### BEGIN SOLUTION
+        u = self.mlp(self.features(s).transpose(0, 1)).transpose(0, 1)  # (B, m, 2) raw outputs
+        return bounded_controls(u, s[..., 3], self.max_yaw_rate, self.max_accel, self.v_eps)
+        ### END SOLUTION
+
+
+# %% tags=["check"]
+torch.manual_seed(SEED + 4)
+ref_dyn = ModeDynamics(m=6, hidden=16, layers=3, max_yaw_rate=1.0, max_accel=6.0)
+mine_dyn = MyModeDynamics(m=6, hidden=16, layers=3, max_yaw_rate=1.0, max_accel=6.0)
+with torch.no_grad():  # other weights than the ones it was built with: a copy of __init__ cannot pass
+    for w in ref_dyn.parameters():
+        w.normal_(0.0, 0.5)
+s_mod = torch.randn(8, 6, 4, generator=torch.Generator().manual_seed(3)) * torch.tensor([20.0, 20.0, 2.0, 4.0])
+s_mod[..., 3] = s_mod[..., 3].abs()  # (8, 6, 4) speeds 0 .. ~12 m/s
+check_module("MyModeDynamics", mine_dyn, ref_dyn, s_mod)
+print("MyModeDynamics matches ModeDynamics with the same weights: outputs and gradients")
 
 # %% [markdown]
 # The package's version is `ModeDynamics.forward`: the MLP's raw outputs for all modes, then the same bounded

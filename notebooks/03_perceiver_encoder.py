@@ -67,11 +67,11 @@ from pcm_lite.config import lite, paper
 from pcm_lite.data.dataset import sample_batch
 from pcm_lite.model.attention import AttentionBlock, MultiHeadAttention
 from pcm_lite.model.encoder import AgentEmbedding, MapEmbedding, PerceiverEncoder, SceneEmbedding
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, check_module, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (weights, batch choice, toy tensors)
-FULL: bool = False  # True: paper sizes (d = 240, 32 agents, 384 x 20-point polylines, 192 latents)
+FULL: bool = False  # True: the paper's d = 240, 384 x 20-point polylines (+ pcm_lite's 32 agents, 192 latents)
 THREADS: int = 0  # torch CPU threads; 0 = $PCM_LITE_THREADS or 2 (the course laptop)
 CITY: str = ""  # city under data/sample/ ("" = the first found); a random batch if none is bundled
 DATA_DIR: str = ""  # or any ScenarioNet folder (overrides CITY), e.g. real data
@@ -205,8 +205,8 @@ print("both code paths agree")
 #
 # **Idea.** Attention works on sets of equal-width vectors, so every agent and every polyline first becomes one
 # $d$-dimensional token. The paper: "we use 1-layer and 2-layer MLP respectively to project agents trajectories and map
-# polylines into hidden spaces" (Section IV-B). Where it is silent, `pcm_lite` decided (the two cells after the table
-# show the package's `pcm_lite.model.encoder.AgentEmbedding` and `MapEmbedding`):
+# polylines into hidden spaces" (Section IV-B). Where it is silent, `pcm_lite` decided (the cell after the table
+# shows the package's `pcm_lite.model.encoder.AgentEmbedding`; you write `MapEmbedding` yourself right after):
 #
 # * inputs are divided by fixed constants first (positions by 20 m, velocities by 10 m/s, accelerations by 5 m/s²,
 #   sizes by 5 m), looked up by channel *name*;
@@ -227,6 +227,48 @@ print("both code paths agree")
 
 # %%
 show_source(AgentEmbedding)
+
+# %% [markdown]
+# ### Exercise 1 — the polyline embedding $\mathbf{Z}_M$ as a module
+#
+# Write the `forward` of `MyMapEmbedding(map_, map_mask)`: `map_` (B, P, L, F_M), `map_mask` (B, P, L) bool →
+# `(z_m (B, P, d), map_valid (B, P))`, with the layers `__init__` gives you, as the list above says: divide by
+# `self.scale`, zero the invalid points (`torch.where`, so that garbage there cannot leak), `self.point` on every
+# point, a max-pool over the **valid** points only, ReLU, `self.out`, `self.norm`; a polyline without a valid
+# point is padding (`map_valid` False, embedding exactly 0). The check loads the weights of a package
+# `MapEmbedding` into yours and compares both outputs and the gradients of every weight on this notebook's
+# batch; the package's version is shown after it.
+
+# %% tags=["solution"]
+class MyMapEmbedding(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.register_buffer("scale", MapEmbedding(d).scale, persistent=False)  # (F_M,) channel divisors
+        self.point = nn.Linear(self.scale.numel(), d)  # per-point layer
+        self.out = nn.Linear(d, d)
+        self.norm = nn.LayerNorm(d, elementwise_affine=False)
+
+    def forward(self, map_, map_mask):
+        ### BEGIN SOLUTION
+        valid_pt = map_mask.bool()[..., None]  # (B, P, L, 1)
+        x = torch.where(valid_pt, map_ / self.scale, torch.zeros(()))  # (B, P, L, F_M)
+        h = self.point(x).masked_fill(~valid_pt, float("-inf"))  # (B, P, L, d)
+        pooled = torch.relu(h.max(dim=2).values)  # (B, P, d): -inf of empty polylines -> 0
+        valid = map_mask.bool().any(dim=-1)  # (B, P)
+        return torch.where(valid[..., None], self.norm(self.out(pooled)), torch.zeros(())), valid
+        ### END SOLUTION
+
+
+# %% tags=["check"]
+torch.manual_seed(SEED + 5)
+ref_map = MapEmbedding(mcfg.d)
+garbage = batch.map.masked_fill(~batch.map_mask.bool()[..., None], float("nan"))  # NaN at invalid points
+check_module("MyMapEmbedding", MyMapEmbedding(mcfg.d), ref_map, garbage, batch.map_mask)
+print("MyMapEmbedding matches MapEmbedding with the same weights (outputs and gradients), NaN-safe")
+
+# %% [markdown]
+# The package's version, `pcm_lite.model.encoder.MapEmbedding` (it pools before the ReLU: the two orders give the
+# same numbers because ReLU is monotone, and pooling first is one pass over (B, P, d) instead of (B, P, L, d)):
 
 # %%
 show_source(MapEmbedding)
@@ -374,6 +416,15 @@ plt.show()
 # and 64 … 384 polylines. Caveat we measured: in this torch version the counter does **not** see the fused CPU
 # attention kernel, so we count on the explicit path (`return_attn=True`, the same maths); wall times use the fused
 # path. Wall times on a shared machine are noisy: the plot shows the median of `COST_REPEATS` calls.
+#
+# **Predict, then run.** Going from 64 to 384 polylines multiplies the tokens by about 5. By about how much will
+# the Perceiver's FLOPs grow with 32 latents, and will 192 latents always be cheaper than full self-attention?
+
+# %% tags=["instructor"]
+# **Answer.** Much less than 5×: only the one cross-attention layer sees the tokens, and its cost is linear in
+# $N$; the two latent self-attention layers do not depend on $N$ at all (the run gives an exponent of about 0.4).
+# And no: with 192 latents the Perceiver costs *more* than full self-attention below about 200 tokens — latents
+# pay off only when there are more tokens than latents.
 
 # %%
 class FullSelfAttention(nn.Module):
@@ -485,9 +536,10 @@ plt.show()
 # (12.5× fewer) and with 192 latents 79.7 MFLOP. From $N = 80$ to $400$ the full model's FLOPs grow with exponent
 # 1.42, not yet 2: at $d = 64$ the projections and feed-forward layers (linear in $N$) are still a large share; the
 # $N^2 d$ term takes over as $N$ grows. The Perceiver's grow with exponent 0.42: its latent self-attention does not
-# depend on $N$ at all. Note the crossing: with 192 latents (the paper's size) the Perceiver costs *more* than full
-# self-attention below about 200 tokens — latents pay off only when there are more tokens than latents; the paper's
-# $32 + 384 = 416$ tokens are past that point. Wall times follow the same order (in our run, 1 thread on a machine
+# depend on $N$ at all. Note the crossing: with 192 latents (`pcm_lite`'s paper-scale preset; the paper gives no
+# number) the Perceiver costs *more* than full
+# self-attention below about 200 tokens — latents pay off only when there are more tokens than latents; the
+# paper-scale preset's $32 + 384 = 416$ tokens (the paper's 384 polylines, our 32 agents) are past that point. Wall times follow the same order (in our run, 1 thread on a machine
 # shared with other jobs: 17.6 ms for full self-attention against 2.7 ms for 32 latents at $N = 400$); yours will
 # differ, the order should not.
 
@@ -502,6 +554,14 @@ plt.show()
 #
 # Test (1): mask polyline `j` of sample 0, then fill its features with NaN and huge numbers: $\mathbf{C}$ must not
 # change at all. As a control, change a *valid* polyline: $\mathbf{C}$ must change.
+#
+# **Predict, then run.** If padded polylines were only zeroed (no key padding mask), would $\mathbf{C}$ still be
+# unchanged when we add more padding?
+
+# %% tags=["instructor"]
+# **Answer.** No. A zero token is still a key: it gets the score $q \cdot (W_K\,\mathrm{LN}(0) + b_K)$, a share of
+# the softmax, and adds its value to the output, so more padding would dilute the attention to the real tokens.
+# Zeroing protects the matmuls from NaN; only the mask removes the token from the softmax.
 
 # %%
 def context_of(b):
@@ -568,10 +628,11 @@ print("empty scenes get a finite, latents-only context; the rest of the batch is
 # %% [markdown]
 # ## 6. Exercises
 #
-# Each exercise has a cell for your code (between the `BEGIN/END SOLUTION` lines) and a check cell below it: run both.
+# Exercise 1 stood in section 2. Each exercise has a cell for your code (between the `BEGIN/END SOLUTION` lines) and a
+# check cell below it: run both.
 
 # %% [markdown]
-# ### Exercise 1 — masked scaled dot-product attention
+# ### Exercise 2 — masked scaled dot-product attention
 #
 # Write `masked_attention(q, k, v, key_valid)` for `q` (B, H, L_q, d_k), `k`, `v` (B, H, L_k, d_k) and `key_valid`
 # (B, L_k) bool. Return `(out, weights)`: `out` (B, H, L_q, d_k) and the weights (B, H, L_q, L_k). Masked keys must get
@@ -619,7 +680,7 @@ print("masked_attention matches torch and guards empty rows")
 
 
 # %% [markdown]
-# ### Exercise 2 — count the cost of attention
+# ### Exercise 3 — count the cost of attention
 #
 # Write `attention_macs(L_q, L_k, d)`: the multiply-adds of **one** `MultiHeadAttention` call (one sample) with $L_q$
 # queries, $L_k$ keys and width $d$ — the four projections $\mathbf{W}_Q$ ($L_q$ rows), $\mathbf{W}_K$, $\mathbf{W}_V$
@@ -627,7 +688,8 @@ print("masked_attention matches torch and guards empty rows")
 # weighted sum $\mathbf{A}\mathbf{V}$ over all heads (the number of heads cancels out). Ignore biases, softmax and
 # scaling. The check compares with what `FlopCounterMode` measures (FLOPs / 2). Then use it to fill `ratio_paper`:
 # how many times more attention MACs a full self-attention layer over $N = 32 + 384$ tokens costs than the Perceiver's
-# cross-attention layer with 192 latents over the same tokens, at $d = 240$.
+# cross-attention layer with 192 latents over the same tokens, at $d = 240$ (the paper-scale preset: the paper's
+# $d$ and 384 polylines; 32 agents and 192 latents are `pcm_lite`'s choices, the paper gives neither).
 
 # %% tags=["solution"]
 def attention_macs(L_q, L_k, d):

@@ -151,7 +151,7 @@ def check_module(name: str, mine, reference, *inputs, rtol: float = 1e-5, atol: 
     The ``reference`` module's weights are loaded into ``mine`` (``load_state_dict``, strict), both run on
     ``inputs`` in eval mode and every output tensor is compared (:func:`check_close`); with ``grads`` the
     gradient of a random weighting of the outputs is compared parameter by parameter. ``mine`` runs inside
-    :func:`forbid` of ``reference``'s class and of ``forbidden``. Raises ``AssertionError`` naming the
+    :func:`forbid` of the reference class's ``forward`` and of ``forbidden``. Raises ``AssertionError`` naming the
     missing parameter, the output or the parameter whose gradient differs.
     """
     want_keys, have = reference.state_dict(), mine.state_dict()
@@ -171,7 +171,7 @@ def check_module(name: str, mine, reference, *inputs, rtol: float = 1e-5, atol: 
     mine.eval()
     reference.eval()
     ref_out = _outputs(reference(*inputs), name)
-    with forbid(type(reference), *forbidden):
+    with forbid(type(reference).forward, *forbidden):
         got_out = _outputs(mine(*inputs), name)
     if set(got_out) != set(ref_out):
         raise AssertionError(f"{name}: your module returns {sorted(got_out)}, reference {sorted(ref_out)}")

@@ -183,9 +183,9 @@ def _assert_messages(source: str) -> list[str]:
     asserts = [n for n in ast.walk(tree) if isinstance(n, ast.Assert)]
     problems = [f"line {ln}: assert without a message (say what went wrong and a hint)" for ln in bare]
     if not asserts and not any(
-        getattr(c.func, "id", getattr(c.func, "attr", "")) == "check_close" for c in calls
+        getattr(c.func, "id", getattr(c.func, "attr", "")) in ("check_close", "check_module") for c in calls
     ):
-        problems.append("no assert or check_close(...) in the check cell")
+        problems.append("no assert, check_close(...) or check_module(...) in the check cell")
     return problems
 
 

@@ -42,8 +42,8 @@ def arc_exact(s0, yaw_rate, t):
     out = rollout(lambda s: bicycle_field(s, w, 0.0), s0, dt / 100, 100 * len(t), "rk4")
     return out[..., 99::100, :2]
 """,
-    ("02", "MyBatchedMLP"): """\
-class MyBatchedMLP(BatchedMLP):
+    ("02", "MyModeDynamics"): """\
+class MyModeDynamics(ModeDynamics):
     pass
 """,
     ("03", "MyMapEmbedding"): """\
@@ -149,7 +149,7 @@ NO_SHORTCUT: dict[tuple[str, str], str] = {
 #: (notebook number, exercise name) -> package names whose source is the exercise's answer
 REFERENCES: dict[tuple[str, str], tuple[str, ...]] = {
     ("02", "my_rk4_step"): ("rk4_step",),
-    ("02", "MyBatchedMLP"): ("BatchedMLP",),
+    ("02", "MyModeDynamics"): ("ModeDynamics.forward",),
     ("03", "MyMapEmbedding"): ("MapEmbedding",),
     ("04", "my_intervene"): ("intervene",),
     ("04", "my_l_do"): ("intervention_loss",),
