@@ -27,6 +27,16 @@ class FeatureConfig:
     agent_radius: float = 60.0  #: metres around the target within which neighbours are considered
     predict_types: tuple[str, ...] = ("VEHICLE",)  #: agent types that become prediction targets
     min_future_steps: int = 10  #: fewer valid future steps -> target skipped, counted
+    #: how targets are chosen in a file without ``tracks_to_predict`` (a file that lists them always uses
+    #: them): "benchmark" -- vehicles valid at t_H and at every future step that move >= min_target_motion
+    #: metres between t_H and the end of the future (parked cars are no targets, as in the benchmarks);
+    #: "all" -- every predict-type track valid at t_H with >= min_future_steps valid future steps
+    target_rule: str = "benchmark"
+    min_target_motion: float = 2.0  #: metres; the "benchmark" rule's threshold (UniTraj drops < 2 m)
+    #: steps between anchors in a long file without ``tracks_to_predict`` (10 = 1 s at 10 Hz): a window at
+    #: every anchor t_H = first, first + stride, ... that leaves a full future (a 20 s scene: 12 windows);
+    #: 0 = one window per file, at the first anchor. Files with tracks_to_predict keep their one anchor
+    anchor_stride: int = 10
 
     def key(self) -> str:
         """A short stable hash of this config, used to key the preprocessing cache."""

@@ -317,14 +317,15 @@ def test_skip_and_count_reasons():
     assert [s["meta"]["track_id"] for s in samples] == ["ego"]
     assert skipped == Counter(not_predict_type=1, unknown_track=1, missing_anchor=1, short_future=1)
     assert candidate_targets(sc, LITE) == [("ego", 20)]
-    # without tracks_to_predict every vehicle is a candidate
+    # without tracks_to_predict, target_rule "all" (one window) makes every vehicle a candidate
     auto = dataclasses.replace(sc, tracks_to_predict=[])
-    targets, sk = target_selection(auto, LITE)
+    every = dataclasses.replace(LITE, target_rule="all", anchor_stride=0)
+    targets, sk = target_selection(auto, every)
     assert {t for t, _ in targets} == {"ego", "n0", "n1", "n2", "n3", "n4"}
     assert sk == Counter(missing_anchor=1, short_future=1)
     # a truncated window without current_time_index is ambiguous
     trunc = dataclasses.replace(make_scenario(T=66, cti=None), tracks_to_predict=[])
-    samples, sk = featurize_scenario(trunc, LITE)
+    samples, sk = featurize_scenario(trunc, every)
     assert not samples and sk["ambiguous_anchor"] == 6
     # a NaN at a valid step is caught, not passed on
     bad = make_track("bad", ego.position + 1, ego.heading)
@@ -360,7 +361,7 @@ def test_real_waymo_frames():
     scenarionet = pytest.importorskip("pcm_lite.data.scenarionet")
     if not hasattr(scenarionet, "iter_scenarios"):
         pytest.skip("pcm_lite.data.scenarionet reader not available yet")
-    cfg = FeatureConfig()
+    cfg = FeatureConfig(target_rule="all", anchor_stride=0)  # one window per file: every vehicle at t_H
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
         n = moved = 0
         for sc in scenarionet.iter_scenarios(folder):

@@ -5,8 +5,8 @@
   do>`` that :func:`pcm_lite.cli.main.main` prints (exit code 2).
 * :class:`Parser` -- an ``ArgumentParser`` whose argument errors are that one line too (exit code 2).
 * :class:`HelpFormatter` -- ``--help`` shows every option's default.
-* :func:`positive_int`, :func:`positive_float`, :func:`nonnegative_float`, :func:`open_unit_float` --
-  ``type=`` converters that refuse what makes no sense.
+* :func:`positive_int`, :func:`nonnegative_int`, :func:`positive_float`, :func:`nonnegative_float`,
+  :func:`open_unit_float` -- ``type=`` converters that refuse what makes no sense.
 * :func:`check_database` -- "does not exist" / "is not a folder" / "holds no ScenarioNet database" (a
   database, a summary-less folder of ``sd_*.pkl`` and a parent of databases are all accepted).
 """
@@ -135,6 +135,14 @@ def positive_int(text: str) -> int:
     value = _number(text, int)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer >= 0 (a stride, where 0 switches it off)."""
+    value = _number(text, int)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
     return value
 
 

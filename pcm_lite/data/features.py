@@ -27,13 +27,24 @@ meta          dict              scenario_id, track_id, dataset, city, source, an
 
 * *Anchor* (:func:`choose_anchor`): the file's ``current_time_index`` when it leaves >= T_H - 1 = 20
   earlier steps, else the smallest step that gives T_H past steps (20). Waymo motion files (cti = 10,
-  91 steps) thus get anchor 20 with 70 future steps; Waymo 20 s files (cti = 0) get anchor 20 too, one
-  sample per agent (later anchors are not used). A file without ``current_time_index`` that is shorter than
-  T_H + T steps (a truncated nuScenes prediction window) has an ambiguous anchor and is skipped (reason
+  91 steps) thus get anchor 20 with 70 future steps. A file without ``current_time_index`` that is shorter
+  than T_H + T steps (a truncated nuScenes prediction window) has an ambiguous anchor and is skipped (reason
   ``ambiguous_anchor``).
-* *Targets* (:func:`target_selection`): the file's ``tracks_to_predict`` of the types ``cfg.predict_types``;
-  when the file lists none (Waymo 20 s files), every track of those types. Either way a target needs to be
-  valid at t_H and to have >= ``cfg.min_future_steps`` valid future steps; the others are counted by reason.
+* *Windows* (:func:`anchor_steps`): a long file that does not list ``tracks_to_predict`` (Waymo 20 s files,
+  full nuScenes scenes) gives a window at every ``cfg.anchor_stride`` steps from that first anchor while a
+  full future of T steps fits: a 20 s scene at the default stride of 10 steps (1 s) gives 12 windows, like the
+  benchmarks' 8 s windows cut from long recordings. Windows of one recording overlap, so a split must keep
+  them on one side (:func:`pcm_lite.data.dataset.scene_key`). A file that lists ``tracks_to_predict`` (Waymo
+  motion files, the synthetic cities) has one window, at its anchor: the one its targets were chosen for.
+* *Targets* (:func:`target_selection`): the file's ``tracks_to_predict`` of the types ``cfg.predict_types``,
+  valid at t_H and with >= ``cfg.min_future_steps`` valid future steps. When the file lists none, the rule is
+  ``cfg.target_rule``: ``"benchmark"`` (the default) takes the vehicles valid at t_H **and at every future
+  step** that move at least ``cfg.min_target_motion`` (2 m) between t_H and the end of the future -- as
+  UniTraj, whose protocol the paper follows, drops target agents that move less than 2 m; parked cars, which
+  constant velocity predicts perfectly, are then no targets (``stationary_target``). ``"all"`` takes every
+  track of those types valid at t_H with >= ``cfg.min_future_steps`` valid future steps. The synthetic cities
+  list ``tracks_to_predict`` in 81-step files, so both rules and any stride give them the same samples. Every
+  candidate not taken is counted by reason, once per window.
 * *Velocity*: the file's recorded velocity rotated into the frame. A track whose recorded velocity is zero
   at every valid step although it moves (> 1 m/s by finite differences), or non-finite, falls back to finite
   differences of position. *Acceleration*: finite differences of that velocity. Both differences are taken
@@ -65,6 +76,13 @@ import numpy as np
 from pcm_lite.config import FeatureConfig
 from pcm_lite.data.batch import AGENT_FEATURES, F_A, F_M, MAP_FEATURES, MAP_TYPES
 from pcm_lite.data.scenario import AGENT_TYPES, Scenario
+from pcm_lite.data.targets import (  # noqa: F401  (re-exported: the selection is part of this module's API)
+    TARGET_RULES,
+    anchor_steps,
+    candidate_targets,
+    choose_anchor,
+    target_selection,
+)
 
 #: Explicit mapping from ScenarioNet / MetaDrive map type strings to :data:`pcm_lite.data.batch.MAP_TYPES`.
 #: Types not listed are classified by :func:`map_type_index`'s patterns (``ROAD_LINE_*WHITE*`` -> line_white,
@@ -97,8 +115,11 @@ SKIP_REASONS: dict[str, str] = {
     "unknown_track": "tracks_to_predict names a track that is not in the file",
     "not_predict_type": "a tracks_to_predict entry whose type is not in cfg.predict_types",
     "missing_anchor": "a candidate (tracks_to_predict entry, or any predict-type track when the file lists "
-                      "none) is not valid at the anchor step t_H",
+                      "none) is not valid at the anchor step t_H (counted once per window)",
     "short_future": "fewer than cfg.min_future_steps valid future steps",
+    "partial_future": "cfg.target_rule 'benchmark', no tracks_to_predict: not valid at every future step",
+    "stationary_target": "cfg.target_rule 'benchmark', no tracks_to_predict: moves less than "
+                         "cfg.min_target_motion metres between t_H and the end of its future",
     "ambiguous_anchor": "no current_time_index and too short for T_H + T steps (truncated window)",
     "non_finite": "a NaN/inf reached the sample (bad values at valid steps)",
 }
@@ -138,72 +159,6 @@ def map_type_index(type_str: str) -> int:
         else:
             name = "other"
     return MAP_TYPES.index(name)
-
-
-# ----------------------------------------------------------------------------------------------------
-# anchor and targets
-
-
-def choose_anchor(scenario: Scenario, cfg: FeatureConfig) -> int:
-    """The anchor step t_H: ``current_time_index`` if it leaves T_H - 1 earlier steps, else T_H - 1 (= 20).
-
-    A file without ``current_time_index`` that is shorter than T_H + T steps gets T_H - 1 here too, but
-    :func:`target_selection` skips its targets as ``ambiguous_anchor``. Used in
-    ``notebooks/10_your_own_data.ipynb``, whose exercise 1 re-derives both rules (``anchor_step``).
-    """
-    need = cfg.history_steps - 1
-    cti = scenario.current_time_index
-    if cti is not None and cti >= need:
-        return int(cti)
-    return need
-
-
-def target_selection(scenario: Scenario, cfg: FeatureConfig) -> tuple[list[tuple[str, int]], Counter]:
-    """Targets that can give a sample, as ``(track_id, anchor)``, and a ``Counter`` of the skipped ones.
-
-    Candidates are ``scenario.tracks_to_predict`` filtered to ``cfg.predict_types`` or, when the file lists
-    none, every track of those types; each needs to be valid at the anchor with >= ``cfg.min_future_steps``
-    valid future steps (module docstring).
-    """
-    skipped: Counter = Counter()
-    anchor = choose_anchor(scenario, cfg)
-    if scenario.tracks_to_predict:
-        cands = []
-        for tid in scenario.tracks_to_predict:
-            tr = scenario.tracks.get(str(tid))
-            if tr is None:
-                skipped["unknown_track"] += 1
-            elif tr.type not in cfg.predict_types:
-                skipped["not_predict_type"] += 1
-            else:
-                cands.append(str(tid))
-    else:
-        cands = [tid for tid, tr in scenario.tracks.items() if tr.type in cfg.predict_types]
-    if scenario.current_time_index is None and scenario.length < cfg.history_steps + cfg.future_steps:
-        skipped["ambiguous_anchor"] += len(cands)
-        return [], skipped
-    targets = []
-    for tid in cands:
-        reason = _target_problem(scenario.tracks[tid].valid, anchor, cfg)
-        if reason:
-            skipped[reason] += 1
-        else:
-            targets.append((tid, anchor))
-    return targets, skipped
-
-
-def candidate_targets(scenario: Scenario, cfg: FeatureConfig) -> list[tuple[str, int]]:
-    """``(track_id, anchor)`` of every agent that gives a sample (:func:`target_selection` counts skips)."""
-    return target_selection(scenario, cfg)[0]
-
-
-def _target_problem(valid: np.ndarray, anchor: int, cfg: FeatureConfig) -> str:
-    """'' if a track with this valid mask can be a target at ``anchor``, else the skip reason."""
-    if not (0 <= anchor < len(valid)) or not valid[anchor]:
-        return "missing_anchor"
-    if int(valid[anchor + 1 : anchor + 1 + cfg.future_steps].sum()) < cfg.min_future_steps:
-        return "short_future"
-    return ""
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ import torch
 from pcm_lite.config import Config, get_config
 from pcm_lite.data.dataset import ScenarioDataset, make_loader
 from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS, aggregate, compute_metrics
+from pcm_lite.evaluation.motion import motion_labels, motion_markdown, motion_table
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.physics import baselines
 from pcm_lite.utils import atomic_write_text, set_threads
@@ -88,7 +89,9 @@ def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Calla
                 cols[k].append(torch.as_tensor(m[k]).detach().double().cpu().numpy().reshape(-1))
             if loss_of is not None:
                 cols["nll"].append(np.full(len(batch), float(loss_of(out, batch))))
-            metas.extend(dict(x) for x in batch.meta)
+            speed, path = motion_labels(batch.target.detach().cpu().numpy(),
+                                        batch.target_mask.detach().cpu().numpy())  # (B,) each
+            metas.extend(dict(x, motion=str(a), path=str(b)) for x, a, b in zip(batch.meta, speed, path))
             if keep is not None:
                 keep(out, batch)
     finally:
@@ -112,7 +115,9 @@ def evaluate(
 
     ``cfg.features`` decides how samples are cut (use the checkpoint's config for a trained model). Returns
     ``{'per_sample': {metric: array}, 'meta': [...], 'groups': {group: {metric: float, 'n': int}}, 'n': N,
-    'skipped': {reason: count}}``. A ready ``dataset`` may be passed instead of re-reading ``folders``;
+    'skipped': {reason: count}, 'motion': {class: {metric: float, 'n': int, 'share': float}}}`` -- the
+    motion split of :mod:`pcm_lite.evaluation.motion` (each meta also holds its ``motion`` and ``path``
+    class). A ready ``dataset`` may be passed instead of re-reading ``folders``;
     ``verbose`` prints the dataset's one-line report (samples, skips).
     """
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -135,7 +140,9 @@ def evaluate(
         row["n"] = counts.get(g, 0)
         table[g] = row
     skipped = dict(getattr(dataset, "skipped", {}) or {})
-    return {"per_sample": per, "meta": metas, "groups": table, "n": len(metas), "skipped": skipped}
+    motion = motion_table(per, [m["motion"] for m in metas], [m["path"] for m in metas])
+    return {"per_sample": per, "meta": metas, "groups": table, "n": len(metas), "skipped": skipped,
+            "motion": motion}
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -207,14 +214,17 @@ def metrics_table(groups: dict[str, dict], name: str = "") -> str:
 
 
 def write_evaluation(result: dict, out_dir: str | Path, name: str) -> dict[str, Path]:
-    """Write ``<name>.json`` (groups, n, skipped) and ``<name>.md`` (the table) to ``out_dir``, each
-    atomically; return the paths."""
+    """Write ``<name>.json`` (groups, n, skipped, motion split) and ``<name>.md`` (the tables) to
+    ``out_dir``, each atomically; return the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     js = out_dir / f"{name}.json"
     md = out_dir / f"{name}.md"
     payload = {"name": name, "n": result["n"], "groups": result["groups"],
-               "skipped": result.get("skipped", {})}
+               "skipped": result.get("skipped", {}), "motion": result.get("motion", {})}
     atomic_write_text(js, json.dumps(payload, indent=2, default=float))
-    atomic_write_text(md, metrics_table(result["groups"], name))
+    text = metrics_table(result["groups"], name)
+    if result.get("motion"):
+        text += "\n" + motion_markdown(result["motion"], name)
+    atomic_write_text(md, text)
     return {"json": js, "markdown": md}

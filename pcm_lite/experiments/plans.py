@@ -3,12 +3,18 @@ its statistics (the orchestration of ``pcm-lite reproduce`` is :mod:`pcm_lite.ex
 
 
 
-**Zero-shot protocol** (paper Section IV, Tables I-II): train on the *source* city only (its validation split
-is carved out of its own training scenarios), then evaluate on the test set of every *unseen* city and on the
-source's own test set (the in-domain reference). Methods: PCM-lite, Wayformer-lite (PCM with both components
-off), constant velocity and CTRV (deterministic: one evaluation, std 0). Learned methods run once per seed; a
-table cell is the mean ± sample standard deviation (ddof = 1) over seeds of the metric *averaged over the
-unseen cities with equal weight* (each city a domain, as the paper's "nuScenes" column is one domain).
+**Zero-shot protocol** (paper Section IV, Tables I-II): train on the *source dataset* only (its validation
+split is carved out of its own training scenarios), then evaluate on the test set of every *target dataset*
+and on the source's own test set (the in-domain reference). The datasets are the styles of
+:mod:`pcm_lite.data.synthetic.domains`: each mixes the same four city layouts and the targets shift one factor
+each (map conventions, recording, driving culture, a spurious map feature) or all of them, as real datasets
+differ. Methods: PCM-lite, Wayformer-lite (PCM with both components off), constant velocity and CTRV
+(deterministic: one evaluation, std 0). Learned methods run once per seed; a table cell is the mean ± sample
+standard deviation (ddof = 1) over seeds; "unseen" columns average the targets with equal weight.
+
+**Extrapolation stress test** (secondary): the earlier protocol, trained on one city (``gridtown``: straight
+roads, right-angle junctions) and tested on the other cities, whose curves it never saw. It tests
+extrapolation to unseen manoeuvres, not a dataset shift; :attr:`Plan.extrapolation_seeds` sets its runs.
 
 **Sharing.** A trained model is identified by its resolved config (training seed included) and its training
 data; runs are cached in ``<out>/runs/<variant>_<hash>_s<seed>/``. PCM at k = 0.5, lambda = 1 is the zero-shot
@@ -27,8 +33,9 @@ from pathlib import Path
 
 from pcm_lite import paths
 from pcm_lite.config import Config, get_config
-from pcm_lite.data.synthetic import make_dataset
+from pcm_lite.data.synthetic import make_dataset, make_styled_dataset
 from pcm_lite.data.synthetic.cities import CITIES
+from pcm_lite.data.synthetic.domains import DATASETS, SOURCE, TARGETS
 
 #: table row name -> model variant (:data:`pcm_lite.model.pcm.MODEL_VARIANTS`) for learned methods
 LEARNED: dict[str, str] = {"PCM-lite": "pcm", "Wayformer-lite": "wayformer"}
@@ -66,7 +73,8 @@ class Plan:
     max_steps: int | None = None
     source: str | None = None  #: None -> the first preset of pcm_lite.data.synthetic.CITIES that has data
     cities: list[str] | None = None  #: None -> every city found
-    data: str = "sample"  #: "sample", "generate" or "folders" (then ``folders`` names them)
+    #: the extrapolation test's city data: "sample", "generate" or "folders" (then ``folders`` names them)
+    data: str = "sample"
     folders: dict | None = None  #: {city or dataset: {"train": folder, "test": folder}} for data="folders"
     n_train: int = 0
     n_test: int = 0
@@ -75,6 +83,11 @@ class Plan:
     model_overrides: dict = field(default_factory=dict)
     feature_overrides: dict = field(default_factory=dict)
     train_overrides: dict = field(default_factory=dict)
+    #: the zero-shot protocol: scenarios of the source dataset's train split and of every test split
+    n_dataset_train: int = 60
+    n_dataset_test: int = 12
+    targets: list[str] | None = None  #: target dataset styles (None: all of domains.TARGETS)
+    extrapolation_seeds: list[int] = field(default_factory=lambda: [0])  #: [] skips the stress test
     latency_repeats: int = 20
     latency_paper: bool = True  #: also time PCM / Wayformer at the paper's sizes
     figure_scenes: int = 4
@@ -93,7 +106,9 @@ class Plan:
 
     def label(self) -> str:
         """A one-line description for tables and the summary."""
-        data = {"sample": "bundled data/sample",
+        data = (f"datasets {self.n_dataset_train} train / {self.n_dataset_test} test scenarios; "
+                "extrapolation: ")
+        data += {"sample": "bundled data/sample",
                 "generate": f"generated, {self.n_train} train / {self.n_test} test scenarios per city",
                 "folders": f"folders {sorted(self.folders or {})}"}.get(self.data, self.data)
         steps = f" (max {self.max_steps} steps)" if self.max_steps else ""
@@ -102,8 +117,9 @@ class Plan:
 
 
 def quick_plan() -> Plan:
-    """``reproduce --quick``: a smoke run (about 1-2 min on 2 cores) on the bundled data, 1 seed, 3 sweep
-    points each. Labelled quick."""
+    """``reproduce --quick``: a smoke run (a few minutes on 2 cores) on small generated datasets (60 source
+    training scenarios, 12 test scenarios per dataset) and the bundled cities, 1 seed, 3 sweep points each.
+    Labelled quick."""
     return Plan(name="quick")
 
 
@@ -126,6 +142,9 @@ def full_plan() -> Plan:
         data="generate",
         n_train=400,
         n_test=30,
+        n_dataset_train=400,
+        n_dataset_test=40,
+        extrapolation_seeds=[0],
         latency_repeats=50,
         figure_scenes=6,
     )
@@ -145,6 +164,9 @@ def tiny_plan() -> Plan:
         data="generate",
         n_train=3,
         n_test=2,
+        n_dataset_train=4,
+        n_dataset_test=2,
+        targets=["recording", "all"],
         data_seed=7,
         model_overrides=dict(
             d=16, num_heads=2, num_latents=4, enc_self_layers=1, dec_layers=1, ode_hidden=16, ode_layers=2
@@ -217,6 +239,35 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
                     shutil.rmtree(db)
                 make_dataset(db, c, n, seed, split=split)
             out[c][split] = db
+    return out
+
+
+def prepare_datasets(plan: Plan, workdir: Path | None = None, jobs: int = 1) -> dict[str, dict[str, Path]]:
+    """``{dataset: {'train': folder, 'test': folder}}`` of the zero-shot protocol, generated and cached.
+
+    The source dataset gets a train split (``plan.n_dataset_train`` scenarios, seed ``plan.data_seed``) and
+    a test split; every target gets a test split only (``plan.n_dataset_test`` scenarios, seed
+    ``data_seed + 1``: disjoint from training). Folders live under ``workdir`` or
+    :func:`pcm_lite.paths.cache_dir`.
+    """
+    targets = list(plan.targets) if plan.targets is not None else list(TARGETS)
+    unknown = [t for t in targets if t not in DATASETS or t == SOURCE.name]
+    if unknown:
+        raise ValueError(f"Plan.targets: unknown target dataset(s) {unknown}; choose from {list(TARGETS)}")
+    base = Path(workdir) if workdir is not None else paths.cache_dir() / "reproduce_data"
+    out: dict[str, dict[str, Path]] = {}
+    for name in [SOURCE.name, *targets]:
+        splits = [("test", plan.n_dataset_test, plan.data_seed + 1)]
+        if name == SOURCE.name:
+            splits.insert(0, ("train", plan.n_dataset_train, plan.data_seed))
+        out[name] = {}
+        for split, n, seed in splits:
+            db = base / f"dataset-{name}_{split}_n{n}_seed{seed}"
+            if not _has_db(db):
+                if db.exists():
+                    shutil.rmtree(db)
+                make_styled_dataset(db, name, n, seed, split=split, jobs=jobs)
+            out[name][split] = db
     return out
 
 

@@ -19,6 +19,15 @@ import numpy as np
 from pcm_lite.data.scenarionet import write_dataset
 from pcm_lite.data.synthetic.agents import Pedestrians
 from pcm_lite.data.synthetic.cities import CITIES, CityPreset, get_city
+from pcm_lite.data.synthetic.domains import (
+    DATASETS,
+    get_style,
+    marking_lanes,
+    marking_polygon,
+    restyle_map,
+    restyle_recording,
+    styled_preset,
+)
 from pcm_lite.data.synthetic.drivers import simulate
 from pcm_lite.data.synthetic.layout import LayoutError
 from pcm_lite.data.synthetic.roads import build_network
@@ -31,6 +40,8 @@ __all__ = [
     "generate_many",
     "iter_scenarios",
     "make_dataset",
+    "make_styled_dataset",
+    "DATASETS",
     "scenario_rng",
     "DATASET",
     "VERSION",
@@ -52,28 +63,47 @@ def scenario_rng(city: str, seed: int, index: int, attempt: int = 0) -> np.rando
     return np.random.default_rng([zlib.crc32(city.encode()), int(seed), int(index), int(attempt)])
 
 
-def generate_scenario(city: str, seed: int, index: int) -> dict:
+def generate_scenario(city: str, seed: int, index: int, style: str | None = None) -> dict:
     """Generate scenario ``index`` of ``city`` under ``seed`` as a raw ScenarioNet dict (deterministic).
 
     Draws again (``attempt`` 1, 2, ...) when a layout is unusable or no vehicle stays in view for the whole
     window, so every returned scenario has at least one entry in ``metadata["tracks_to_predict"]``.
+    ``style`` names a dataset style of :data:`pcm_lite.data.synthetic.domains.DATASETS` (its driving
+    culture, markings, map conventions and recording); ``None`` is the plain city, as before styles existed.
+    Each style draws its own random stream, so its scenarios are not the source's with a few changes.
     """
     preset = get_city(city)
+    st = get_style(style) if style is not None else None
+    if st is not None:
+        preset = styled_preset(preset, st)
+    stream = city if st is None else f"{st.name}/{city}"
     last: Exception | None = None
     for attempt in range(MAX_ATTEMPTS):
-        rng = scenario_rng(city, seed, index, attempt)
+        rng = scenario_rng(stream, seed, index, attempt)
         try:
             net = build_network(preset, rng, MAP_HALF + SIM_MARGIN, MAP_HALF)
             n_steps = WARMUP + LENGTH + 1
             peds = Pedestrians(net, preset, rng, n_steps * 0.1, MAP_HALF)
             sim = simulate(net, preset, rng, n_steps, peds)
-            sc = write_scenario(net, sim, peds, city, seed, index, rng, WARMUP, LENGTH, CURRENT, MAP_HALF)
+            marks = []
+            if st is not None:
+                for li in marking_lanes(net.lanes, st, rng):
+                    poly = marking_polygon(net.lanes[li].pts, net.lanes[li].width)
+                    if poly is not None:
+                        marks.append(poly)
+            sc = write_scenario(net, sim, peds, city, seed, index, rng, WARMUP, LENGTH, CURRENT, MAP_HALF,
+                                markings=marks)
+            if st is not None:
+                restyle_recording(restyle_map(sc, st, rng), st, rng)
+                sc["metadata"]["style"] = st.name
+                sid = f"{st.name}-{sc['id']}"
+                sc["id"] = sc["metadata"]["scenario_id"] = sc["metadata"]["id"] = sid
         except (LayoutError, ValueError) as e:
             last = e
             continue
         sc["metadata"]["attempt"] = attempt
         return sc
-    raise RuntimeError(f"{city}/{seed}/{index}: no usable scenario in {MAX_ATTEMPTS} draws (last: {last})")
+    raise RuntimeError(f"{stream}/{seed}/{index}: no usable scenario in {MAX_ATTEMPTS} draws (last: {last})")
 
 
 def iter_scenarios(city: str, n: int, seed: int) -> Iterator[dict]:
@@ -83,11 +113,12 @@ def iter_scenarios(city: str, n: int, seed: int) -> Iterator[dict]:
 
 
 def _generate_task(task: tuple) -> dict:
-    """One task of :func:`generate_many`: ``(city, seed, index)``, or ``(city, seed, index, split)``."""
-    city, seed, index, *split = task
-    sc = generate_scenario(city, seed, index)
-    if split:
-        sc["metadata"]["split"] = split[0]
+    """One task of :func:`generate_many`: ``(city, seed, index)``, ``(city, seed, index, split)`` or
+    ``(city, seed, index, split, style)``."""
+    city, seed, index, *rest = task
+    sc = generate_scenario(city, seed, index, style=rest[1] if len(rest) > 1 else None)
+    if rest:
+        sc["metadata"]["split"] = rest[0]
     return sc
 
 
@@ -129,6 +160,27 @@ def make_dataset(
         raise ValueError(f"make_dataset: n must be >= 1, got {n}")
     tasks = [(city, int(seed), i, split) for i in range(n)]
     return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, city, split, progress))
+
+
+def make_styled_dataset(
+    out: str | os.PathLike,
+    style: str,
+    n: int,
+    seed: int,
+    split: str = "train",
+    progress: bool = False,
+    jobs: int = 1,
+) -> list[str]:
+    """Write ``n`` scenarios of the dataset style ``style`` (:data:`DATASETS`) as one ScenarioNet database.
+
+    Scenario ``i`` comes from the style's city ``cities[i % len(cities)]`` with generator index ``i``, so
+    every dataset mixes the same city layouts in the same proportions; the rest as :func:`make_dataset`.
+    """
+    st = get_style(style)
+    if n < 1:
+        raise ValueError(f"make_styled_dataset: n must be >= 1, got {n}")
+    tasks = [(st.cities[i % len(st.cities)], int(seed), i, split, st.name) for i in range(n)]
+    return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, st.name, split, progress))
 
 
 def _progress(it, n: int, city: str, split: str, on: bool):

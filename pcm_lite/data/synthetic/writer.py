@@ -78,8 +78,13 @@ def write_scenario(
     length: int,
     current: int,
     map_half: float,
+    markings: list[np.ndarray] = (),
 ) -> dict:
-    """Assemble the raw scenario dict; raises ``ValueError`` if no vehicle is valid over the whole window."""
+    """Assemble the raw scenario dict; raises ``ValueError`` if no vehicle is valid over the whole window.
+
+    ``markings``: polygons ``(4, 2)`` in the local frame written as ``SPEED_BUMP`` features (the dataset
+    styles' marking, :mod:`pcm_lite.data.synthetic.domains`).
+    """
     fr = _Frame(rng)
     dt = 0.1
     sl = slice(warmup, warmup + length)
@@ -152,7 +157,7 @@ def write_scenario(
     order = list(tracks)
     sdc_id = ids[sdc]
     # ------------------------------------------------------------------------------------------------ map
-    map_features = _map_features(net, fr, map_half)
+    map_features = _map_features(net, fr, map_half, markings)
     # --------------------------------------------------------------------------------------------- metadata
     object_summary = {tid: _object_summary(tracks[tid], tid) for tid in order}
     ttp = {
@@ -246,8 +251,8 @@ def _every_second(p: np.ndarray) -> np.ndarray:
     return p.take(idx, axis=0)
 
 
-def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
-    """Lanes (with entry/exit ids), lines, edges, bike lanes, crosswalks, driveways, stop signs."""
+def _map_features(net: Network, fr: _Frame, map_half: float, markings=()) -> dict:
+    """Lanes (with entry/exit ids), lines, edges, bike lanes, crosswalks, driveways, stop signs, markings."""
     feats: dict[str, dict] = {}
     pending: list[tuple[dict, str, np.ndarray]] = []  # geometry to move to the global frame in one go
     nid = 100
@@ -302,6 +307,11 @@ def _map_features(net: Network, fr: _Frame, map_half: float) -> dict:
             f["entry_lanes"], f["exit_lanes"] = [], []
         feats[str(nid)] = f
         nid += 1
+    for poly in markings:
+        if np.all(np.abs(poly) <= map_half):
+            feats[str(nid)] = {"type": "SPEED_BUMP", "polygon": None}
+            pending.append((feats[str(nid)], "polygon", poly))
+            nid += 1
     for cw in net.crosswalks:
         if np.all(np.abs(cw["polygon"]) <= map_half):
             feats[str(nid)] = {"type": "CROSSWALK", "polygon": None}

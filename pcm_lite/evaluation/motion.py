@@ -1,0 +1,99 @@
+"""The motion split of an evaluation: how the targets move in their ground-truth future, and each class's
+metrics, so that parked cars can neither hide nor dominate a number.
+
+Every sample gets two labels from its future ``target`` (T, 2) in its own frame (origin: the target at t_H,
++x: its heading then) and ``target_mask`` (T,):
+
+* **speed class**: ``stationary`` -- the last valid future position lies within :data:`STATIONARY_M` (2 m) of
+  the origin (the threshold below which the benchmarks drop targets, see
+  ``FeatureConfig.min_target_motion``); ``slow`` -- it moved more, at a mean speed (displacement over the
+  observed future's duration) below :data:`SLOW_MPS` (5 m/s = 18 km/h: queues, junction crawls, parking
+  manoeuvres); ``moving`` -- faster. A sample without a valid future step is ``unknown``.
+* **path class** (slow and moving samples): ``turning`` when the direction of the last valid future step
+  differs from the heading at t_H by at least :data:`TURN_DEG` (30 degrees, the Waymo Open Dataset's bound for
+  a straight trajectory), else ``straight``; stationary ones get ``-``.
+
+:func:`motion_table` gives the sample-weighted metrics per class (``n`` and ``share`` of the samples scored);
+:func:`motion_markdown` the table that ``pcm-lite evaluate`` prints.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS
+
+#: metres: a target whose future ends closer than this to where it was at t_H is ``stationary``
+STATIONARY_M = 2.0
+#: m/s: below this mean future speed a target that moved is ``slow``, else ``moving``
+SLOW_MPS = 5.0
+#: degrees: a future heading change at least this large is ``turning``, else ``straight``
+TURN_DEG = 30.0
+#: the speed classes, then the path classes, in table order
+SPEED_CLASSES: tuple[str, ...] = ("stationary", "slow", "moving")
+PATH_CLASSES: tuple[str, ...] = ("straight", "turning")
+#: the columns of :func:`motion_markdown`: the paper's four metrics
+PAPER_METRICS: tuple[str, ...] = ("minADE6", "minFDE6", "brier_minFDE", "miss_rate")
+
+
+def motion_labels(target: np.ndarray, target_mask: np.ndarray,
+                  dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """``(speed, path)`` labels (two ``(N,)`` string arrays) of futures ``target (N, T, 2)``, ``target_mask
+    (N, T)`` sampled every ``dt`` seconds (module docstring)."""
+    t = np.asarray(target, dtype=np.float64).reshape(-1, *np.shape(target)[-2:])  # (N, T, 2)
+    m = np.asarray(target_mask, dtype=bool).reshape(t.shape[:2])  # (N, T)
+    N, T = m.shape
+    has = m.any(1)  # (N,)
+    last = T - 1 - np.argmax(m[:, ::-1], axis=1)  # (N,) last valid step
+    end = t[np.arange(N), last]  # (N, 2)
+    disp = np.hypot(end[:, 0], end[:, 1])  # (N,) metres from the origin
+    speed = disp / ((last + 1) * dt)  # (N,) mean m/s over the observed future
+    ok = m[:, 1:] & m[:, :-1]  # (N, T - 1) both ends of a step valid
+    seg_at = T - 2 - np.argmax(ok[:, ::-1], axis=1) if T > 1 else np.zeros(N, dtype=int)  # (N,)
+    seg = np.diff(t, axis=1)[np.arange(N), seg_at] if T > 1 else end  # (N, 2) last valid step
+    seg = np.where((ok.any(1) if T > 1 else np.zeros(N, bool))[:, None], seg, end)  # else: origin -> end
+    turn = np.degrees(np.abs(np.arctan2(seg[:, 1], seg[:, 0])))  # (N,) |heading change|
+    still = disp < STATIONARY_M
+    speed_cls = np.where(~has, "unknown", np.where(still, "stationary", np.where(speed < SLOW_MPS, "slow",
+                                                                                   "moving")))
+    path_cls = np.where(~has | still, "-", np.where(turn >= TURN_DEG, "turning", "straight"))
+    return speed_cls.astype(object), path_cls.astype(object)
+
+
+def motion_table(per_sample: dict, speed: np.ndarray, path: np.ndarray) -> dict[str, dict]:
+    """``{class: {metric: mean, 'n': int, 'share': float}}`` for every speed and path class, then ``all``.
+
+    ``per_sample`` maps metrics to ``(N,)`` arrays; ``speed`` / ``path`` are :func:`motion_labels`. ``n`` and
+    ``share`` count every sample of the class; each metric's mean is over the samples where it is finite
+    (NaN when there is none, e.g. a class without samples).
+    """
+    cols = {k: np.asarray(per_sample[k], dtype=np.float64).reshape(-1) for k in METRICS if k in per_sample}
+    speed, path = np.asarray(speed, dtype=object), np.asarray(path, dtype=object)
+    N = len(speed)
+    out: dict[str, dict] = {}
+    for name, sel in [*((c, speed == c) for c in SPEED_CLASSES), *((c, path == c) for c in PATH_CLASSES),
+                      ("all", np.ones(N, dtype=bool))]:
+        row = {}
+        for k, v in cols.items():
+            use = sel & np.isfinite(v)
+            row[k] = float(v[use].mean()) if use.any() else math.nan
+        n = int(sel.sum())
+        row["n"], row["share"] = n, (n / N if N else math.nan)
+        out[name] = row
+    return out
+
+
+def motion_markdown(table: dict[str, dict], name: str = "") -> str:
+    """The motion split as a markdown table: class, samples, share, then the four metrics of the paper."""
+    metrics = [k for k in PAPER_METRICS if k in METRICS]
+    head = "| motion | samples | share | " + " | ".join(METRIC_LABELS[k] for k in metrics) + " |"
+    rule = "| --- | ---: | ---: | " + " | ".join("---:" for _ in metrics) + " |"
+    lines = [f"**{name}: motion split**\n" if name else "", head, rule]
+    for cls, row in table.items():
+        label = f"{cls} (moved >= {STATIONARY_M:g} m)" if cls in PATH_CLASSES else cls
+        share = f"{100 * row['share']:.0f} %" if math.isfinite(row.get("share", math.nan)) else "–"
+        cells = [f"{row[k]:.3f}" if math.isfinite(row.get(k, math.nan)) else "–" for k in metrics]
+        lines.append(f"| {label} | {row['n']} | {share} | " + " | ".join(cells) + " |")
+    return "\n".join(x for x in lines if x) + "\n"
