@@ -395,6 +395,35 @@ class ScenarioDataset(Dataset):
         return f"ScenarioDataset({self.report().splitlines()[0]})"
 
 
+# ----------------------------------------------------------------------------------------------------------
+# splits by recording: windows of one scene never land on both sides
+
+#: a nuScenes prediction window's id, ``scene-0103_<instance token>_<sample token>``: the recording is the
+#: ``scene-0103`` before the first underscore
+_WINDOW_ID = re.compile(r"^(scene-\d+)_.+$")
+
+
+def recording_id(scenario_id: str) -> str:
+    """The recording a scenario id was cut from: ``scene-0103`` for a nuScenes prediction window
+    ``scene-0103_<instance>_<sample>``, else the id itself (a Waymo or nuScenes file is one recording)."""
+    m = _WINDOW_ID.match(str(scenario_id))
+    return m.group(1) if m else str(scenario_id)
+
+
+def scene_key(meta: dict) -> str:
+    """The key that keeps a recording's samples together in a split: ``dataset/city/recording``.
+
+    Every window (anchor) of one file shares it, and so do the separate files of one nuScenes scene's
+    prediction windows (:func:`recording_id`). Splits of real data go by this key, never by sample.
+    """
+    return f"{meta.get('dataset', '')}/{meta.get('city', '')}/{recording_id(meta.get('scenario_id', ''))}"
+
+
+def shared_scenes(a: list[dict], b: list[dict]) -> set[str]:
+    """The :func:`scene_key` of every recording with samples in both meta lists (empty: no leakage)."""
+    return {scene_key(m) for m in a} & {scene_key(m) for m in b}
+
+
 def collate(samples: list[dict]) -> Batch:
     """Stack sample dicts into a :class:`~pcm_lite.data.batch.Batch` of tensors (bool masks); meta a list."""
     if not samples:

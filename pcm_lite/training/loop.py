@@ -50,7 +50,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from pcm_lite.config import Config
-from pcm_lite.data.dataset import ScenarioDataset, collate
+from pcm_lite.data.dataset import ScenarioDataset, collate, scene_key
 from pcm_lite.evaluation.evaluate import score_loader
 from pcm_lite.model.checkpoint import RunLock, read_checkpoint, save_checkpoint
 from pcm_lite.model.losses import gmm_loss, pcm_loss
@@ -176,7 +176,7 @@ def sample_meta(dataset, collate_fn: Callable | None = None) -> list[dict]:
 
 
 def _scenario_key(m: dict) -> str:
-    return f"{m.get('dataset', '')}/{m.get('city', '')}/{m.get('scenario_id', '')}"
+    return scene_key(m)  # dataset/city/recording: every window of one recording on the same side
 
 
 def split_by_scenario(metas: Sequence[dict], val_fraction: float) -> tuple[list[int], list[int]]:
