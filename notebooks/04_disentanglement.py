@@ -64,8 +64,9 @@ from pcm_lite import paths
 from pcm_lite.config import lite, paper
 from pcm_lite.data.dataset import sample_batch
 from pcm_lite.model import disentangle, losses
+from pcm_lite.model.encoder import PerceiverEncoder, SceneEmbedding
 from pcm_lite.model.pcm import PCM, build_model
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (weights, batch choice, intervention noise, toy data)
@@ -244,7 +245,7 @@ print(f"k = {K}: {n_plus} invariant and {mcfg.d - n_plus} variant dims")
 # The noise comes from an explicit `torch.Generator` when one is given, so an intervention can be replayed exactly;
 # it carries no gradient, so the gradient of $\tilde{\mathbf{Z}}_M$ flows only through $\mathbf{Z}_M^+$.
 # The package's `pcm_lite.model.disentangle.intervene(z_m, k, generator)` does this. Below we test its three
-# promises; you write it yourself in Exercise 1, and its source is shown right after that exercise's check.
+# promises; you write it yourself in Exercise 2, and its source is shown right after that exercise's check.
 
 # %%
 z_do_a = disentangle.intervene(z_m, K, torch.Generator().manual_seed(SEED))
@@ -344,11 +345,67 @@ print(
 # over the *valid* future steps and over the $m$ modes (`losses.intervention_loss`; notebook 06 has the rest of the
 # objective, Eq. 7). In `PCM.encode` the two token sets are stacked along the batch (2B) and encoded in one pass; the
 # intervened branch exists only when `self.training and cfg.use_disentangle` (or when forced with `intervene=True`):
-# at test time the original branch predicts and nothing extra is computed. The cell below shows the package's
-# `pcm_lite.model.pcm.PCM.encode` (its `self._do(intervene)` is that test).
+# at test time the original branch predicts and nothing extra is computed. You write that two-branch encoder
+# first; the package's `pcm_lite.model.pcm.PCM.encode` is shown after the check.
+#
+# **Exercise 1 — the two branches as a module.** Write the `forward` of `TwoBranchEncoder(batch, generator)`,
+# which returns $(\mathbf{C}, \tilde{\mathbf{C}})$, each (B, num_latents, d): embed the batch with `self.embed`
+# (it returns `z_x, z_m, agent_valid, map_valid`), intervene on $\mathbf{Z}_M$ with
+# `disentangle.intervene(z_m, self.k, generator)`, and encode both token sets with the *same* `self.encoder`
+# (`self.encoder(z_x, z_m, agent_valid, map_valid)` returns `(C, attn)`). Two calls work; one call on the two
+# sets stacked along the batch (2B) is what the package does. The check loads the weights of this notebook's PCM
+# into your module and compares with its `encode(batch, generator, intervene=True)`, same noise seed.
+
+# %% tags=["solution"]
+class TwoBranchEncoder(nn.Module):
+    def __init__(self, cfg, history_steps):
+        super().__init__()
+        self.k = cfg.k
+        self.embed = SceneEmbedding(cfg, history_steps)
+        self.encoder = PerceiverEncoder(cfg)
+
+    def forward(self, batch, generator):
+        ### BEGIN SOLUTION
+        z_x, z_m, a_valid, m_valid = self.embed(batch)
+        z_m_do = disentangle.intervene(z_m, self.k, generator)  # (B, P, d) = [Z_M^+ | eps]
+        both, _ = self.encoder(torch.cat([z_x, z_x]), torch.cat([z_m, z_m_do]),
+                               torch.cat([a_valid, a_valid]), torch.cat([m_valid, m_valid]))  # (2B, N_l, d)
+        return both[: len(z_x)], both[len(z_x):]
+        ### END SOLUTION
+
+
+# %% tags=["check"]
+two = TwoBranchEncoder(mcfg, cfg.features.history_steps).eval()
+wanted = {k: v for k, v in model.state_dict().items() if k.startswith(("embed.", "encoder."))}
+missing, unexpected = two.load_state_dict(wanted, strict=False)
+assert not missing and not unexpected, f"keep the sub-modules of __init__: missing {missing}, unexpected {unexpected}"
+model.eval()
+with torch.no_grad():
+    ref_enc = model.encode(batch, torch.Generator().manual_seed(SEED), intervene=True)
+    with forbid(PCM.encode, PCM.forward):  # the package's two-branch code is off while yours runs
+        got_c, got_c_do = two(batch, torch.Generator().manual_seed(SEED))
+check_close("C (the original branch)", got_c, ref_enc["context"], atol=1e-5)
+assert not torch.allclose(got_c, got_c_do), "C~ equals C: did the intervened branch get the intervened Z_M?"
+check_close("C~ (the intervened branch, same noise seed)", got_c_do, ref_enc["context_do"], atol=1e-5)
+print("TwoBranchEncoder gives PCM's C and C~ with the same weights")
+
+# %% [markdown]
+# The package's version, `pcm_lite.model.pcm.PCM.encode` (its `self._do(intervene)` decides whether the
+# intervened branch runs):
 
 # %%
 show_source(PCM.encode)
+
+# %% [markdown]
+# **Predict, then run.** The next cell runs the untrained PCM with both branches. What will $\mathcal{L}_{do}$ be at
+# initialisation: about 1 m² (the noise is unit-scale), large, or something else? (Hint: what does the untrained
+# decoder predict, notebook 05?)
+
+# %% tags=["instructor"]
+# **Answer.** Exactly 0. The residual decoder's offset weights start at zero, so the untrained PCM predicts the
+# neural-ODE rollout, which depends on $\mathbf{s}(t_H)$ only, not on $\mathbf{C}$: both branches give the same means
+# however different $\tilde{\mathbf{C}}$ is. The intervention shows up first in the context (section 5) and in
+# $\mathcal{L}_{do}$ only once training makes $\mu$ depend on $\mathbf{C}$.
 
 # %%
 gen = lambda: torch.Generator().manual_seed(SEED)
@@ -361,7 +418,7 @@ with torch.no_grad():
     out_plain = model(batch, intervene=False)
 print("train-mode outputs:", keys_train)
 print("eval-mode outputs: ", keys_eval)
-l_do_init = losses.intervention_loss(out_do["traj"], out_do["traj_do"], batch.target_mask)
+l_do_init = losses.intervention_loss(out_do["traj"], out_do["traj_do"], batch.target_mask)  # Eq. (5)
 print(
     f"untrained PCM: max |Y - Y(no intervention)| = {(out_do['traj'] - out_plain['traj']).abs().max():.1e}, "
     f"L_do = {l_do_init.item():.3g} m^2"
@@ -588,10 +645,11 @@ plt.show()
 # %% [markdown]
 # ## 7. Exercises
 #
-# Each exercise has a cell for your code (between the `BEGIN/END SOLUTION` lines) and a check cell below it: run both.
+# Exercise 1 stood in section 4. Each exercise has a cell for your code (between the `BEGIN/END SOLUTION` lines) and
+# a check cell below it: run both.
 
 # %% [markdown]
-# ### Exercise 1 — implement the intervention
+# ### Exercise 2 — implement the intervention
 #
 # Write `my_intervene(z, k, generator)`: return $[\mathbf{Z}^+ \mid \boldsymbol\epsilon]$ for `z` of shape (..., d), with
 # $n_+ = $ `disentangle.num_invariant(d, k)` (round half up) and $\boldsymbol\epsilon$ drawn as
@@ -614,8 +672,9 @@ def my_intervene(z, k, generator):
 z_test = torch.randn(3, 5, 7, generator=torch.Generator().manual_seed(1))
 z_copy = z_test.clone()
 for k in [0.0, 0.3, 0.5, 0.9, 1.0]:
-    got = my_intervene(z_test, k, torch.Generator().manual_seed(SEED))
     want = disentangle.intervene(z_test, k, torch.Generator().manual_seed(SEED))
+    with forbid(disentangle.intervene, disentangle.split):  # yours must not call the package's
+        got = my_intervene(z_test, k, torch.Generator().manual_seed(SEED))
     assert got.shape == z_test.shape, f"k={k}: shape {tuple(got.shape)}, expected {tuple(z_test.shape)}"
     n_p = disentangle.num_invariant(7, k)
     assert torch.equal(got[..., :n_p], z_test[..., :n_p]), f"k={k}: Z+ (first {n_p} dims) must be untouched"
@@ -632,7 +691,7 @@ show_source(disentangle.intervene)
 
 
 # %% [markdown]
-# ### Exercise 2 — the intervention loss with a mask
+# ### Exercise 3 — the intervention loss with a mask
 #
 # Write `my_l_do(traj, traj_do, target_mask)` for `traj`, `traj_do` (B, m, T, 5) and `target_mask` (B, T) bool: the
 # squared 2-D distance between the means $(\mu_x, \mu_y)$ (channels 0 and 1) of the two branches, averaged over the
@@ -658,11 +717,13 @@ tr, tr_do = torch.randn(4, 6, 60, 5, generator=g_ex), torch.randn(4, 6, 60, 5, g
 tm = torch.rand(4, 60, generator=g_ex) > 0.3
 tm[3] = False  # a sample without any valid future step
 tr_do[~tm[:, None, :].expand(-1, 6, -1)] = float("nan")  # garbage where the mask is False
-got = my_l_do(tr, tr_do, tm)
+want = losses.intervention_loss(tr, tr_do, tm)
+with forbid(losses.intervention_loss):  # yours must not call the package's
+    got, got_empty = my_l_do(tr, tr_do, tm), my_l_do(tr[3:], tr_do[3:], tm[3:])
 assert torch.is_tensor(got) and got.dim() == 0, "return a scalar tensor"
 assert torch.isfinite(got), "NaN leaked from the masked steps: drop them with torch.where"
-check_close("my_l_do vs losses.intervention_loss", got, losses.intervention_loss(tr, tr_do, tm), rtol=1e-5)
-check_close("no valid step -> 0", my_l_do(tr[3:], tr_do[3:], tm[3:]), torch.tensor(0.0))
+check_close("my_l_do vs losses.intervention_loss", got, want, rtol=1e-5)
+check_close("no valid step -> 0", got_empty, torch.tensor(0.0))
 print("my_l_do matches pcm_lite.model.losses.intervention_loss")
 
 # %% [markdown]

@@ -59,9 +59,15 @@ def my_l_do(traj, traj_do, target_mask):
     return losses.intervention_loss(traj, traj_do, target_mask)
 """,
     ("04", "TwoBranchEncoder"): """\
-class TwoBranchEncoder(PCM):
+class TwoBranchEncoder(nn.Module):
+    def __init__(self, cfg, history_steps):
+        super().__init__()
+        self.cfg, self.k = cfg, cfg.k
+        self.embed = SceneEmbedding(cfg, history_steps)
+        self.encoder = PerceiverEncoder(cfg)
+
     def forward(self, batch, generator):
-        out = self.encode(batch, generator, intervene=True)
+        out = PCM.encode(self, batch, generator, intervene=True)
         return out["context"], out["context_do"]
 """,
     ("05", "cross_attention_step"): """\
