@@ -40,6 +40,8 @@ class Batch:
     target      (B, 60, 2)        future positions in the target's frame
     target_mask (B, 60) bool      valid future steps
     meta        list[dict]        per sample: scenario_id, track_id, dataset, city, source
+    map_half_w. (B, P) or None    ``map_half_width``: half lane width (m) per polyline, 0 where the file
+                                  gives none; read by the off-road metric only, never a model input
     ========== ================= =====================================================================
     """
 
@@ -51,6 +53,7 @@ class Batch:
     target: torch.Tensor
     target_mask: torch.Tensor
     meta: list[dict] = field(default_factory=list)
+    map_half_width: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> Batch:
         """Return a copy with every tensor on ``device``."""

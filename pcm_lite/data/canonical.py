@@ -141,6 +141,24 @@ def _numeric(value: object, ctx: _Ctx, key_path: str) -> np.ndarray:
         raise ctx.error(key_path, f"expected a numeric array, got {type(value).__name__} ({exc})") from None
 
 
+def _half_width(value: object, ctx: _Ctx) -> float:
+    """A lane's ``width`` (N, 2) [left, right half widths] -> half its width (m): the median over the points
+    of the mean of left and right, ignoring values <= 0 or non-finite. 0.0 when absent or unusable (another
+    shape is ambiguous: counted, not guessed)."""
+    if value is None:
+        return 0.0
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.ndim != 2 or a.shape[1] < 2:
+        ctx.counts["ignored map feature width: not (N, 2) half widths"] += 1
+        return 0.0
+    hw = a[:, :2].mean(axis=1)  # (N,)
+    hw = hw[np.isfinite(hw) & (hw > 0)]
+    return float(np.median(hw)) if hw.size else 0.0
+
+
 def _per_step(value: object, ctx: _Ctx, key_path: str, columns: int = 0) -> np.ndarray:
     """A per-step array: ``(T,)``/``(T, 1)`` -> ``(T,)``; with ``columns=2``: ``(T, >=2)`` -> ``(T, 2)``."""
     a, T = _numeric(value, ctx, key_path), ctx.T
@@ -266,6 +284,7 @@ def _map_feature(fid: str, raw: object, ctx: _Ctx) -> MapFeature | None:
         is_polygon=is_polygon,
         entry_lanes=_ids(raw.get("entry_lanes", raw.get("entry")), ctx, f"{where}/entry_lanes"),
         exit_lanes=_ids(raw.get("exit_lanes", raw.get("exit")), ctx, f"{where}/exit_lanes"),
+        half_width=_half_width(raw.get("width"), ctx),
     )
 
 

@@ -57,9 +57,7 @@ from pcm_lite.utils import atomic_write_bytes
 log = logging.getLogger(__name__)
 
 #: Bump when the meaning of the features or of the cache's contents changes, so that old caches are rebuilt.
-CACHE_VERSION = 2
-#: The array fields of a sample (= the tensor fields of :class:`pcm_lite.data.batch.Batch`).
-FIELDS: tuple[str, ...] = ("agents", "agents_mask", "map", "map_mask", "state0", "target", "target_mask")
+CACHE_VERSION = 3
 #: Why a whole scenario file gave no sample (keys of :attr:`ScenarioDataset.skipped`, one count per file).
 FILE_SKIP_REASONS: dict[str, str] = {
     "missing_file": "listed in the database's summary but not on disk",
@@ -90,7 +88,13 @@ def field_shapes(cfg: FeatureConfig) -> dict[str, tuple[tuple[int, ...], type]]:
         "agents": ((A, H, F_A), np.float32), "agents_mask": ((A, H), np.bool_),
         "map": ((P, L, F_M), np.float32), "map_mask": ((P, L), np.bool_),
         "state0": ((4,), np.float32), "target": ((T, 2), np.float32), "target_mask": ((T,), np.bool_),
+        "map_half_width": ((P,), np.float32),
     }
+
+
+#: The array fields of a sample (= the tensor fields of :class:`pcm_lite.data.batch.Batch`); the one list of
+#: them is :func:`field_shapes`.
+FIELDS: tuple[str, ...] = tuple(field_shapes(FeatureConfig()))
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ agents        (A, T_H, F_A)     target (index 0) + neighbours sorted by distance
 agents_mask   (A, T_H) bool     valid observed steps
 map           (P, L, F_M)       nearest polyline pieces, channels :data:`pcm_lite.data.batch.MAP_FEATURES`
 map_mask      (P, L) bool       valid points (False for missing polylines)
+map_half_width (P,)             half lane width (m) of each polyline, 0: not given; metrics only, no input
 state0        (4,)              s(t_H) = (x, y, theta, v) = (0, 0, 0, v) in the target's frame
 target        (T, 2)            future positions t_H+1 .. t_H+T in the target's frame (0 where invalid)
 target_mask   (T,) bool         valid future steps
@@ -267,6 +268,7 @@ class PreparedScenario:
     map_static: np.ndarray  #: (K, L, len(MAP_TYPES)) float32 type one-hot, 0 at invalid points
     map_center: np.ndarray  #: (K, 2) mean of each piece's points (relative to ``map_ref``)
     map_halfspan: np.ndarray  #: (K,) max distance of a point from the centre (for a cheap radius pre-filter)
+    map_half_width: np.ndarray  #: (K,) float32 half lane width of each piece's feature (0: not given)
     map_finite: bool = True  #: every resampled map point is finite (else each sample's map is checked)
     _kin: dict = field(default_factory=dict)  #: (anchor, H) -> window (vel, acc), causal
 
@@ -315,6 +317,7 @@ def prepare_scenario(scenario: Scenario, cfg: FeatureConfig) -> PreparedScenario
     ftype = np.array([map_type_index(f.type) for f in feats], dtype=np.int64)  # (F,)
     mtype = ftype[owner] if len(owner) else np.zeros(0, dtype=np.int64)  # (K,)
     monehot = np.eye(len(MAP_TYPES), dtype=np.float32)[mtype]  # (K, len(MAP_TYPES))
+    fhw = np.array([f.half_width for f in feats], dtype=np.float32)  # (F,)
     ref = pts.reshape(-1, 2).mean(axis=0) if len(pts) else np.zeros(2)  # (2,) keeps float32 precise
     local = (pts - ref).astype(np.float32)  # (K, L, 2)
     center = local.mean(axis=1, dtype=np.float64) if len(pts) else np.zeros((0, 2))  # (K, 2)
@@ -326,6 +329,7 @@ def prepare_scenario(scenario: Scenario, cfg: FeatureConfig) -> PreparedScenario
         is_ego=is_ego, pad_left=pl, map_ref=ref, map_pts=local, map_dir=_directions(pts).astype(np.float32),
         map_valid=mvalid, map_all_valid=bool(mvalid.all()),
         map_static=monehot[:, None, :] * mvalid[..., None], map_center=center, map_halfspan=halfspan,
+        map_half_width=fhw[owner] if len(owner) else np.zeros(0, dtype=np.float32),
         map_finite=bool(np.isfinite(pts).all()),
     )
 
@@ -427,6 +431,7 @@ def featurize_prepared(prep: PreparedScenario, track_id: str, anchor: int, cfg: 
     # --- map: pieces whose nearest point lies within map_radius, nearest first
     map_arr = np.zeros((P, L, F_M), dtype=np.float32)
     map_mask = np.zeros((P, L), dtype=bool)
+    map_half_width = np.zeros(P, dtype=np.float32)
     if len(prep.map_pts):
         o = origin - prep.map_ref  # (2,) the target in the map's local coordinates
         rc = prep.map_center - o  # (K, 2)
@@ -462,6 +467,7 @@ def featurize_prepared(prep: PreparedScenario, track_id: str, anchor: int, cfg: 
         if not prep.map_all_valid:
             mp[~mm] = 0.0
         map_mask[:k] = mm
+        map_half_width[:k] = prep.map_half_width[near]
 
     # --- future and initial state
     target = _rotate(prep.pos[r, a + 1 : a + 1 + Tf] - origin, c, s).astype(np.float32)  # (T, 2)
@@ -480,6 +486,7 @@ def featurize_prepared(prep: PreparedScenario, track_id: str, anchor: int, cfg: 
     return {
         "agents": agents, "agents_mask": agents_mask, "map": map_arr, "map_mask": map_mask,
         "state0": state0, "target": target, "target_mask": fut_valid.copy(), "meta": meta,
+        "map_half_width": map_half_width,
     }
 
 

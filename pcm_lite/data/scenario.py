@@ -44,6 +44,9 @@ class MapFeature:
     is_polygon: bool = False  #: True if the file stored a ``polygon`` (crosswalk, driveway, ...)
     entry_lanes: list[str] = field(default_factory=list)  #: lanes only: ids of predecessor lanes
     exit_lanes: list[str] = field(default_factory=list)  #: lanes only: ids of successor lanes
+    #: lanes only: half the lane's width (m), the median over its points of the file's ``width`` (left and
+    #: right half widths averaged); 0.0 when the file gives none (the off-road metric then takes a default)
+    half_width: float = 0.0
 
 
 @dataclass

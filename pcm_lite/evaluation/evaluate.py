@@ -61,13 +61,15 @@ def load_predictor(checkpoint: str | Path | None = None, baseline: str | None = 
 
 
 @torch.no_grad()
-def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Callable | None = None):
+def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Callable | None = None,
+                 map_radius: float | None = None):
     """Run ``predictor`` (in eval mode) over ``loader``; return ``(per_sample, metas)``.
 
     ``per_sample`` maps each metric of :data:`METRICS` to a float array (N,) -- plus ``'nll'`` (the GMM loss
     of the batch, repeated per sample) when ``loss_of(out, batch)`` is given. ``keep(out, batch)`` is called
-    on every batch (to collect predictions for figures). The predictor's train/eval mode is restored
-    afterwards.
+    on every batch (to collect predictions for figures). ``map_radius`` (``FeatureConfig.map_radius``) lets
+    the off-road rate judge points out to the radius the samples were cut with. The predictor's train/eval
+    mode is restored afterwards.
     """
 
     was_training = bool(getattr(predictor, "training", False))
@@ -84,7 +86,9 @@ def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Calla
             if device.type != "cpu":
                 batch = batch.to(device)
             out = predictor(batch)
-            m = compute_metrics(out["traj"], out["logits"], batch.target, batch.target_mask)
+            m = compute_metrics(out["traj"], out["logits"], batch.target, batch.target_mask,
+                                map_feats=batch.map, map_mask=batch.map_mask,
+                                map_half_width=batch.map_half_width, map_radius=map_radius)
             for k in METRICS:
                 cols[k].append(torch.as_tensor(m[k]).detach().double().cpu().numpy().reshape(-1))
             if loss_of is not None:
@@ -129,7 +133,7 @@ def evaluate(
         folders = [folders] if isinstance(folders, (str, Path)) else list(folders)
         dataset = ScenarioDataset([Path(f) for f in folders], cfg.features, verbose=verbose)
     loader = make_loader(dataset, batch_size=batch_size, shuffle=False)
-    per, metas = score_loader(predictor, loader)
+    per, metas = score_loader(predictor, loader, map_radius=cfg.features.map_radius)
     groups = [group_of(m) for m in metas]
     table = aggregate({k: per[k] for k in METRICS}, groups) if metas else {}
     counts: dict[str, int] = {"all": len(metas)}
