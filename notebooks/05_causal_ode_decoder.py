@@ -65,12 +65,13 @@ from pcm_lite.config import lite, paper
 from pcm_lite.data.batch import Batch
 from pcm_lite.data.dataset import sample_batch
 from pcm_lite.model import decoder, losses
+from pcm_lite.model.attention import FeedForward, MultiHeadAttention
 from pcm_lite.model.decoder import CausalAttentionLayer, CausalODEDecoder, RolloutQuery, rollout_features
 from pcm_lite.model.encoder import POS_SCALE
 from pcm_lite.model.losses import RHO_LIMIT
 from pcm_lite.model.neural_ode import NeuralODE
 from pcm_lite.model.pcm import MODEL_VARIANTS, PCM, build_model, count_parameters, wayformer_lite
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, check_module, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (weights, batch choice, training order)
@@ -124,6 +125,16 @@ print(f"batch from {source}: state0 {tuple(batch.state0.shape)}, target {tuple(b
 # | query $q_j$ | `q` | (B, m, d) | — |
 # | $e_j$ | `RolloutQuery.mode_embedding` | (m, d) | — |
 # | context $\mathbf{C}$ | `context` | (B, N_ℓ, d) | — (notebook 03) |
+#
+# **Predict, then run.** Every sample's $\mathbf{s}(t_H)$ is $(0, 0, 0, v)$ in its own frame. On what, then, do its
+# $m$ rollouts — and so its queries $q_j$ — depend?
+
+# %% tags=["instructor"]
+# **Answer.** On the speed $v$ alone (and on the learned weights). The ODE sees only the state, as in the paper, and
+# the agent frame puts every target at the origin heading along $+x$: two samples at the same speed get identical
+# rollouts and identical queries, whatever the map or the neighbours. Everything scene-specific must come from the
+# context $\mathbf{C}$ through the cross-attention of section 2 — which is why it matters that $\mathbf{C}$ carries
+# what generalises. (`ModelConfig.ode_context = "kinematic"` adds the measured yaw rate and acceleration.)
 
 # %%
 torch.manual_seed(SEED)
@@ -197,8 +208,49 @@ print("one d-vector per mode; the queries differ because the rollouts do (and e_
 # concatenated and projected by $\mathbf{W}_O$ (the same `MultiHeadAttention` as the encoder, notebook 03). "We follow
 # each cross-attention block with a self-attention block to enhance the physics query internal relationship": after
 # reading the context, the $m$ modes attend to each other (so they can spread out), then a feed-forward layer; each
-# sub-layer has a residual. The paper stacks $N = 8$ such layers, lite uses 2. The cell below shows the package's
-# `pcm_lite.model.decoder.CausalAttentionLayer`.
+# sub-layer has a residual. The paper stacks $N = 8$ such layers, lite uses 2.
+#
+# "Causal" here means that the context $\mathbf{C}$ is what *causes* the prediction (the latents the ODE queries
+# attend to); it is **not** a causal mask. Nothing is masked in this layer: every mode attends to every latent, and
+# every mode to every other mode (the $m$ modes have no order in time that a mask could respect).
+#
+# **Exercise 1 — a causal attention layer as a module.** Write the `forward` of `MyCausalAttentionLayer(q, context)`:
+# `q` (B, m, d) the mode queries, `context` (B, N_ℓ, d); return the updated `q` (B, m, d). Use the sub-modules of
+# `__init__` (its attention modules are notebook 03's `MultiHeadAttention`: `mha(x_q, x_kv)` returns `(out, attn)`),
+# pre-LayerNorm and a residual around each of the three sub-layers: cross-attention from
+# `norm_cross(q)` to the context (the context is used as it is, no LayerNorm: the encoder normed it already), then
+# self-attention among the modes on `norm_self(q)`, then the feed-forward layer on `norm_ff(q)`. The check loads the
+# weights of a package `CausalAttentionLayer` into yours and compares the outputs and every weight's gradient.
+
+# %% tags=["solution"]
+class MyCausalAttentionLayer(nn.Module):
+    def __init__(self, d, num_heads, ff_mult):
+        super().__init__()
+        self.norm_cross, self.cross = nn.LayerNorm(d), MultiHeadAttention(d, num_heads)
+        self.norm_self, self.self_attn = nn.LayerNorm(d), MultiHeadAttention(d, num_heads)
+        self.norm_ff, self.ff = nn.LayerNorm(d), FeedForward(d, ff_mult)
+
+    def forward(self, q, context):
+        ### BEGIN SOLUTION
+        q = q + self.cross(self.norm_cross(q), context)[0]  # (B, m, d): read the context
+        h = self.norm_self(q)
+        q = q + self.self_attn(h, h)[0]  # the modes look at each other
+        return q + self.ff(self.norm_ff(q))
+        ### END SOLUTION
+
+
+# %% tags=["check"]
+torch.manual_seed(SEED + 6)
+ref_layer = CausalAttentionLayer(mcfg.d, mcfg.num_heads, mcfg.ff_mult)
+q_ex = torch.randn(BATCH, mcfg.num_modes, mcfg.d)  # (B, m, d)
+c_ex = torch.nn.functional.layer_norm(torch.randn(BATCH, mcfg.num_latents, mcfg.d), (mcfg.d,))  # (B, N_l, d)
+check_module("MyCausalAttentionLayer", MyCausalAttentionLayer(mcfg.d, mcfg.num_heads, mcfg.ff_mult), ref_layer,
+             q_ex, c_ex)
+print("MyCausalAttentionLayer matches CausalAttentionLayer with the same weights (outputs and gradients)")
+
+# %% [markdown]
+# The package's version, `pcm_lite.model.decoder.CausalAttentionLayer` (it also returns both attention maps when
+# asked, for section 5):
 
 # %%
 show_source(CausalAttentionLayer)
@@ -532,10 +584,11 @@ if history:
 # %% [markdown]
 # ## 6. Exercises
 #
-# Each exercise has a cell for your code (between the `BEGIN/END SOLUTION` lines) and a check cell below it: run both.
+# Exercise 1 stood in section 2. Each exercise has a cell for your code (between the `BEGIN/END SOLUTION` lines) and
+# a check cell below it: run both.
 
 # %% [markdown]
-# ### Exercise 1 — one cross-attention step by hand
+# ### Exercise 2 — one cross-attention step by hand
 #
 # Write `cross_attention_step(layer, q, context)` for a `CausalAttentionLayer` `layer`, queries `q` (B, m, d) and
 # context `context` (B, N, d). Return `(q_new, A)`: `q_new = q + W_O(concat_h(A_h V_h))` (the layer's first residual
@@ -570,8 +623,9 @@ torch.manual_seed(SEED + 3)
 layer_t = CausalAttentionLayer(16, 4, 2).eval()
 q_t, c_t = torch.randn(2, 6, 16), torch.randn(2, 10, 16)
 with torch.no_grad():
-    got_q, got_A = cross_attention_step(layer_t, q_t, c_t)
     ref_a, ref_A = layer_t.cross(layer_t.norm_cross(q_t), c_t, None, True)
+    with forbid(MultiHeadAttention.forward, CausalAttentionLayer.forward):  # by hand, not the package's
+        got_q, got_A = cross_attention_step(layer_t, q_t, c_t)
 assert got_A.shape == (2, 4, 6, 10), (
     f"A has shape {tuple(got_A.shape)}, expected (B, H, m, N) = (2, 4, 6, 10)"
 )
@@ -581,7 +635,7 @@ print("your cross-attention step equals the package's")
 
 
 # %% [markdown]
-# ### Exercise 2 — the output head's parameterisation
+# ### Exercise 3 — the output head's parameterisation
 #
 # Write `head_to_traj(y, rollout, residual=True)`: from the raw head output `y` (B, m, T, 5) and the rollout (B, m, T, 4)
 # build `traj` (B, m, T, 5) as the package does (table in section 3): $\mu = $ `POS_SCALE * y[..., :2]`, plus

@@ -151,8 +151,8 @@ def check_module(name: str, mine, reference, *inputs, rtol: float = 1e-5, atol: 
     The ``reference`` module's weights are loaded into ``mine`` (``load_state_dict``, strict), both run on
     ``inputs`` in eval mode and every output tensor is compared (:func:`check_close`); with ``grads`` the
     gradient of a random weighting of the outputs is compared parameter by parameter. ``mine`` runs inside
-    :func:`forbid` of the reference class's ``forward`` and of ``forbidden``. Raises ``AssertionError`` naming the
-    missing parameter, the output or the parameter whose gradient differs.
+    :func:`forbid` of the reference class's ``forward`` and of ``forbidden``. Raises ``AssertionError`` naming
+    the missing parameter, the output or the parameter whose gradient differs.
     """
     want_keys, have = reference.state_dict(), mine.state_dict()
     missing = [k for k in want_keys if k not in have]
@@ -173,6 +173,8 @@ def check_module(name: str, mine, reference, *inputs, rtol: float = 1e-5, atol: 
     ref_out = _outputs(reference(*inputs), name)
     with forbid(type(reference).forward, *forbidden):
         got_out = _outputs(mine(*inputs), name)
+    if len(got_out) == len(ref_out) == 1:  # one tensor each: ``q`` and ``(q, None, None)`` agree
+        got_out = {next(iter(ref_out)): next(iter(got_out.values()))}
     if set(got_out) != set(ref_out):
         raise AssertionError(f"{name}: your module returns {sorted(got_out)}, reference {sorted(ref_out)}")
     for k in ref_out:

@@ -161,7 +161,6 @@ REFERENCES: dict[tuple[str, str], tuple[str, ...]] = {
     ("04", "my_l_do"): ("intervention_loss",),
     ("04", "TwoBranchEncoder"): ("encode",),
     ("05", "MyCausalAttentionLayer"): ("CausalAttentionLayer",),
-    ("06", "my_bivariate_nll"): ("bivariate_nll",),
     ("06", "my_winner"): ("winner_mode",),
     ("06", "MyGMMLoss"): ("gmm_loss",),
 }
