@@ -50,9 +50,11 @@ import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
 from matplotlib.patches import Ellipse
+from torch import nn
 from torch.distributions import MultivariateNormal
 
 from pcm_lite import paths
+from pcm_lite.config import ModelConfig
 from pcm_lite.data.testing import random_batch
 from pcm_lite.evaluation.metrics import compute_metrics
 from pcm_lite.model import losses
@@ -64,8 +66,9 @@ from pcm_lite.model.losses import (
     gmm_loss,
     pcm_loss,
 )
+from pcm_lite.model.pcm import build_model
 from pcm_lite.physics.kinematics import bicycle_field, rollout
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED = 0  # random seed (toy data, initial modes, random batch)
@@ -185,13 +188,10 @@ plt.show()
 # follows UniTraj (and MTR): the summed distance $\sum_t \lVert \mu_i(t) - \hat y(t)\rVert$ over the valid steps.
 # Only the winner's Gaussians receive a regression gradient; all logits receive one through the softmax.
 #
-# The cell below shows the package's `pcm_lite.model.losses.gmm_loss`. It checks the shapes, picks the winner
-# with `losses.winner_mode` (exercise 2 asks you to write that one; the package's version is shown after it),
+# The package's `pcm_lite.model.losses.gmm_loss` checks the shapes, picks the winner with `losses.winner_mode`,
 # sums the winner's NLL over the valid steps, adds the cross-entropy of the raw logits and averages over the
-# samples that have at least one valid future step.
-
-# %%
-show_source(gmm_loss)
+# samples that have at least one valid future step. You write the winner in exercise 2 and the whole loss as a
+# module in exercise 4; the package's versions are shown after their checks.
 
 # %% [markdown]
 # **A toy junction.** Every car arrives at 10 m/s heading $+x$; `TOY_P_LEFT` = 70 % turn left, the others right
@@ -620,7 +620,8 @@ mu_ex = torch.randn(50, 2, generator=g_ex, dtype=torch.float64)
 ls_ex = torch.empty(50, 2, dtype=torch.float64).uniform_(-1.5, 1.5, generator=g_ex)
 rho_ex = torch.empty(50, dtype=torch.float64).uniform_(-0.45, 0.45, generator=g_ex)
 y_ex = mu_ex + 1.5 * torch.randn(50, 2, generator=g_ex, dtype=torch.float64)
-got = my_bivariate_nll(mu_ex, ls_ex, rho_ex, y_ex)
+with forbid(losses.bivariate_nll):  # the matrix form, not the package's closed form
+    got = my_bivariate_nll(mu_ex, ls_ex, rho_ex, y_ex)
 assert got.shape == (50,), f"one NLL per sample: expected shape (50,), got {tuple(got.shape)}"
 sd = ls_ex.exp()
 cov_ex = torch.stack([torch.stack([sd[:, 0] ** 2, rho_ex * sd[:, 0] * sd[:, 1]], -1),
@@ -663,14 +664,16 @@ traj_ex[idx_ex, best_ex, :, :2] = target_ex + 0.1  # nearest on the valid steps 
 traj_ex[idx_ex, best_ex] = torch.where(mask_ex[..., None], traj_ex[idx_ex, best_ex],
                                        torch.full_like(traj_ex[:, 0], 1e3))  # ... far on the invalid ones
 target_nan = torch.where(mask_ex[..., None], target_ex, torch.full_like(target_ex, float("nan")))
-got = my_winner(traj_ex, target_nan, mask_ex)
+want = losses.winner_mode(traj_ex, target_nan, mask_ex)
+with forbid(losses.winner_mode, gmm_loss):  # yours must not call the package's
+    got = my_winner(traj_ex, target_nan, mask_ex)
+    got_zero = my_winner(traj_ex, torch.where(mask_ex[..., None], target_ex, torch.zeros_like(target_ex)), mask_ex)
 assert got.shape == (B_ex,) and got.dtype == torch.long, f"expected (B,) long, got {got.shape} {got.dtype}"
-assert torch.equal(got, losses.winner_mode(traj_ex, target_nan, mask_ex)), (
+assert torch.equal(got, want), (
     "differs from pcm_lite.model.losses.winner_mode: count only the valid steps "
     "(torch.where, not * mask: NaN * 0 is NaN)")
 assert torch.equal(got, best_ex), "the planted best mode must win"
-target_zero = torch.where(mask_ex[..., None], target_ex, torch.zeros_like(target_ex))  # finite junk instead
-assert torch.equal(my_winner(traj_ex, target_zero, mask_ex), best_ex), (
+assert torch.equal(got_zero, best_ex), (  # finite junk (zeros) at the invalid steps instead of NaN
     "invalid steps must not count even when they hold finite values: use target_mask")
 print("my_winner OK")
 
@@ -703,12 +706,77 @@ def my_cross_entropy(logits, winner):
 g_ex = torch.Generator().manual_seed(5)
 z_ex = 3 * torch.randn(32, 6, generator=g_ex)
 w_ex = torch.randint(0, 6, (32,), generator=g_ex)
-check_close("my_cross_entropy vs F.cross_entropy", my_cross_entropy(z_ex, w_ex), F.cross_entropy(z_ex, w_ex),
-            rtol=1e-5)
-big = my_cross_entropy(1000 * z_ex, w_ex)
+want, want_big = F.cross_entropy(z_ex, w_ex), F.cross_entropy(1000 * z_ex, w_ex)
+with forbid(F.cross_entropy, F.log_softmax):  # by hand: yours must not call torch's
+    got, big = my_cross_entropy(z_ex, w_ex), my_cross_entropy(1000 * z_ex, w_ex)
+check_close("my_cross_entropy vs F.cross_entropy", got, want, rtol=1e-5)
 assert torch.isfinite(big), "logits of ~1000 overflow exp(): subtract the row maximum first"
-check_close("large logits", big, F.cross_entropy(1000 * z_ex, w_ex), rtol=1e-5)
+check_close("large logits", big, want_big, rtol=1e-5)
 print("my_cross_entropy OK")
+
+
+# %% [markdown]
+# **Exercise 4 -- the GMM loss as a module.** Write the `forward` of `MyGMMLoss(traj, logits, target, target_mask)`
+# returning `(loss, nll, ce)`, Eq. (6) with the package's details (section 2): the winner mode (your `my_winner`),
+# the winner's NLL summed over the valid steps (`bivariate_nll`, with its clipping), the cross-entropy of the raw
+# logits with the winner as label, each averaged over the samples that have at least one valid future step (0 when
+# none has), and `loss = nll + ce`. Invalid target steps may hold NaN: no NaN may reach the loss *or its
+# gradient*. The check runs a PCM with fixed weights on a batch and compares your loss and its gradient with
+# respect to every weight of the model with the package's `gmm_loss`, which is switched off while yours runs.
+
+# %% tags=["solution"]
+class MyGMMLoss(nn.Module):
+    def forward(self, traj, logits, target, target_mask):
+        # traj (B, m, T, 5), logits (B, m), target (B, T, 2), target_mask (B, T) -> (loss, nll, ce) scalars
+        ### BEGIN SOLUTION
+        mask = target_mask.bool()
+        winner = my_winner(traj, target, mask)  # (B,)
+        best = traj[torch.arange(len(traj)), winner]  # (B, T, 5)
+        safe = torch.where(mask[..., None], target, best[..., :2].detach())  # no NaN at invalid steps
+        nll_t = bivariate_nll(best, safe)  # (B, T)
+        nll = torch.where(mask, nll_t, torch.zeros_like(nll_t)).sum(-1)  # (B,)
+        ce = F.cross_entropy(logits, winner, reduction="none")  # (B,)
+        used = mask.any(-1)  # (B,)
+        n = used.sum().clamp(min=1)
+        nll_mean = torch.where(used, nll, torch.zeros_like(nll)).sum() / n
+        ce_mean = torch.where(used, ce, torch.zeros_like(ce)).sum() / n
+        return nll_mean + ce_mean, nll_mean, ce_mean
+        ### END SOLUTION
+
+
+# %% tags=["check"]
+torch.manual_seed(SEED + 7)
+pcm_ex = build_model("pcm", ModelConfig(d=32, num_heads=2, num_latents=8, enc_self_layers=1, dec_layers=1,
+                                        ode_hidden=16)).eval()  # fixed reference weights
+with torch.no_grad():
+    pcm_ex.decoder.head.weight.normal_(0.0, 0.02)  # the mu rows start at 0: make them matter
+b_ex = random_batch(B=6, generator=torch.Generator().manual_seed(SEED + 7))
+b_ex.target_mask[0] = False  # a sample without any valid future step
+b_ex.target_mask[1, 30:] = False
+b_ex.target[~b_ex.target_mask] = float("nan")  # garbage at the invalid steps
+out_ex = pcm_ex(b_ex)
+weights = dict(pcm_ex.named_parameters())
+want_loss, want_parts = gmm_loss(out_ex["traj"], out_ex["logits"], b_ex.target, b_ex.target_mask)
+want_grads = torch.autograd.grad(want_loss, list(weights.values()), retain_graph=True, allow_unused=True)
+with forbid(gmm_loss):
+    got_loss, got_nll, got_ce = MyGMMLoss()(out_ex["traj"], out_ex["logits"], b_ex.target, b_ex.target_mask)
+check_close("loss", got_loss, want_loss, rtol=1e-5)
+check_close("nll (mean over the samples used)", got_nll, want_parts["nll"], rtol=1e-5)
+check_close("ce (mean over the samples used)", got_ce, want_parts["ce"], rtol=1e-5)
+got_grads = torch.autograd.grad(got_loss, list(weights.values()), allow_unused=True)
+for name, g_got, g_want in zip(weights, got_grads, want_grads):
+    zero = torch.zeros_like(weights[name])
+    assert g_got is None or torch.isfinite(g_got).all(), f"NaN in the gradient of {name}: use torch.where"
+    check_close(f"gradient of the loss w.r.t. {name}", zero if g_got is None else g_got,
+                zero if g_want is None else g_want, rtol=1e-4, atol=1e-6)
+print(f"MyGMMLoss = gmm_loss on a PCM's output, gradients of all {len(weights)} weights included")
+
+# %% [markdown]
+# The package's version, `pcm_lite.model.losses.gmm_loss` (it also returns the winner and the number of samples
+# used):
+
+# %%
+show_source(gmm_loss)
 
 # %% [markdown]
 # ## Summary

@@ -8,7 +8,7 @@ Examples::
     pcm-lite course run --sweep                         # notebook 09 over the k and lambda grids -> one table
     pcm-lite course check                               # hygiene report; each .ipynb matches its .py
     pcm-lite course verify --only 00                    # checks fail on the stubs, pass with the solutions
-    pcm-lite course grade submissions/*.ipynb           # run students' notebooks, score their check cells
+    pcm-lite course grade sub/*/04_*.ipynb --csv g.csv  # instructor's checks restored; a CSV gradebook
     pcm-lite course site --out site/ --check            # the course as a website, checked in Chromium
 """
 
@@ -81,9 +81,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     common(p)
     p.add_argument("--timeout", type=int, default=None, help=TIMEOUT_HELP)
 
-    p = add("grade", help="run notebooks (e.g. student submissions) and score their check cells")
+    p = add("grade", help="run student submissions with the instructor's check cells put back; score them")
     p.add_argument("files", nargs="+", help="notebooks to grade")
     p.add_argument("--timeout", type=int, default=None, help=TIMEOUT_HELP)
+    p.add_argument(
+        "--source",
+        default=None,
+        help="instructor notebook whose checks are restored by cell id (default: the course notebook of the "
+        "same file name)",
+    )
+    p.add_argument(
+        "--own-checks", action="store_true", help="run the submission's own checks instead (default: off)"
+    )
+    p.add_argument("--csv", default=None, help="write a CSV gradebook here (default: none)")
 
     p = add("nbgrader", help="write instructor copies with nbgrader cell metadata")
     common(p)
@@ -132,15 +142,33 @@ def _site(args: argparse.Namespace, nbs: list[Path]) -> int:
     return 1 if problems else 0
 
 
+def _grade(args: argparse.Namespace) -> int:
+    """``course grade``: each submission with the instructor's checks restored; optional CSV gradebook."""
+    results = {}
+    for f in args.files:
+        source = None
+        if not args.own_checks:
+            source = Path(args.source) if args.source else course.notebooks_dir() / Path(f).name
+            if not source.is_file():
+                print(f"{f}: no instructor notebook {source} (use --source, or --own-checks)")
+                return 1
+        rows = course.grade(f, timeout=args.timeout or course.CELL_TIMEOUT_S, source=source)
+        results[f] = rows
+        score, top = sum(r["points"] for r in rows), sum(r["max_points"] for r in rows)
+        how = f"checks of {source}" if source else "its own checks"
+        print(f"{f}: {score:g}/{top:g} points, {sum(r['passed'] for r in rows)}/{len(rows)} checks ({how})")
+        for r in rows:
+            where = f"cell {r['cell']}" if r["cell"] is not None else "missing"
+            print(f"  {r['id']} ({where}): {'passed' if r['passed'] else 'FAILED ' + r['error']}")
+    if args.csv:
+        print(f"gradebook: {course.write_gradebook(results, args.csv)}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Dispatch to the chosen action; return the exit code."""
     if args.action == "grade":
-        for f in args.files:
-            rows = course.grade(f, timeout=args.timeout or course.CELL_TIMEOUT_S)
-            print(f"{f}: {sum(r['passed'] for r in rows)}/{len(rows)} checks passed")
-            for r in rows:
-                print(f"  cell {r['cell']}: {'passed' if r['passed'] else 'FAILED ' + r['error']}")
-        return 0
+        return _grade(args)
 
     nbs = course.list_notebooks(args.notebooks, args.only)
     unpaired = [

@@ -9,7 +9,9 @@ notebook 00 introduces these tools. One module per job:
 * :mod:`~pcm_lite.course.hygiene`     -- the parameters cell and :func:`hygiene_problems` (tags, exercises,
   title, network, private ``pcm_lite`` names, ...);
 * :mod:`~pcm_lite.course.student`     -- the student version and nbgrader metadata;
-* :mod:`~pcm_lite.course.grading`     -- :func:`verify_exercises` and :func:`grade`;
+* :mod:`~pcm_lite.course.shortcuts`   -- the package-calling shortcut of every exercise (checks refuse it);
+* :mod:`~pcm_lite.course.grading`     -- :func:`verify_exercises`, :func:`grade` (the instructor's checks
+  restored by cell id, points, hidden tests) and :func:`write_gradebook`;
 * :mod:`~pcm_lite.course.runner`      -- papermill runs, ``notebooks/manifest.json``,
   :func:`environment_report`;
 * :mod:`~pcm_lite.course.sweeps`      -- notebook 09 over k and lambda (:func:`sweep`).
@@ -30,7 +32,14 @@ from pcm_lite.course.catalog import (
     manifest_path,
     notebooks_dir,
 )
-from pcm_lite.course.grading import ExerciseReport, ExerciseResult, grade, verify_exercises
+from pcm_lite.course.grading import (
+    ExerciseReport,
+    ExerciseResult,
+    grade,
+    instructor_checks,
+    verify_exercises,
+    write_gradebook,
+)
 from pcm_lite.course.hygiene import (
     BEGIN_SOLUTION,
     CHECKS,
@@ -39,8 +48,10 @@ from pcm_lite.course.hygiene import (
     REQUIRED_PARAMETERS,
     TAGS,
     TITLE_WORDS,
+    exercise_name,
     exercise_pairs,
     hygiene_problems,
+    leak_problems,
     network_problems,
     parameters_of,
     parse_parameters,
@@ -49,7 +60,16 @@ from pcm_lite.course.hygiene import (
     private_name_problems,
     solution_problems,
 )
-from pcm_lite.course.notebook_io import KERNELSPEC, cell_error, load, pair_problems, save, strip, tags_of
+from pcm_lite.course.notebook_io import (
+    KERNELSPEC,
+    cell_error,
+    load,
+    pair_problems,
+    save,
+    stable_ids,
+    strip,
+    tags_of,
+)
 from pcm_lite.course.runner import (
     RunRecord,
     environment_report,
@@ -61,11 +81,16 @@ from pcm_lite.course.runner import (
     run_notebooks,
     update_manifest,
 )
+from pcm_lite.course.shortcuts import NO_SHORTCUT, REFERENCES, SHORTCUTS
 from pcm_lite.course.student import (
+    BEGIN_HIDDEN,
     CODE_STUB,
+    END_HIDDEN,
     TEXT_STUB,
     build_student,
+    hide_tests,
     nbgrader_notebook,
+    points_of,
     stub_source,
     student_notebook,
 )
@@ -98,7 +123,12 @@ __all__ = [
     "load",
     "pair_problems",
     "save",
+    "stable_ids",
     "strip",
+    # shortcuts
+    "NO_SHORTCUT",
+    "REFERENCES",
+    "SHORTCUTS",
     "tags_of",
     # hygiene
     "BEGIN_SOLUTION",
@@ -108,8 +138,10 @@ __all__ = [
     "REQUIRED_PARAMETERS",
     "TAGS",
     "TITLE_WORDS",
+    "exercise_name",
     "exercise_pairs",
     "hygiene_problems",
+    "leak_problems",
     "network_problems",
     "parameters_of",
     "parse_parameters",
@@ -118,17 +150,23 @@ __all__ = [
     "private_name_problems",
     "solution_problems",
     # student
+    "BEGIN_HIDDEN",
     "CODE_STUB",
+    "END_HIDDEN",
     "TEXT_STUB",
     "build_student",
+    "hide_tests",
     "nbgrader_notebook",
+    "points_of",
     "student_notebook",
     "stub_source",
     # grading
     "ExerciseReport",
     "ExerciseResult",
     "grade",
+    "instructor_checks",
     "verify_exercises",
+    "write_gradebook",
     # runner
     "RunRecord",
     "environment_report",

@@ -1,12 +1,15 @@
 """Exercise verification and grading: every ``check`` cell fails on the stub and passes with the solution.
 
 :func:`verify_exercises` proves it in one fresh kernel per notebook (CI runs it for every notebook);
-:func:`grade` scores the check cells of a student's notebook.
+:func:`grade` scores a student's notebook with the instructor's check cells put back by cell id, with points
+and hidden tests; :func:`write_gradebook` writes the scores as CSV.
 """
 
 from __future__ import annotations
 
 import copy
+import csv
+import io
 import os
 import time
 from dataclasses import dataclass, field
@@ -19,9 +22,10 @@ from nbformat import NotebookNode
 
 from pcm_lite.course.catalog import CELL_TIMEOUT_S
 from pcm_lite.course.hygiene import exercise_name, exercise_pairs
-from pcm_lite.course.notebook_io import cell_error, load, strip, tags_of
+from pcm_lite.course.notebook_io import cell_error, load, stable_ids, strip, tags_of
 from pcm_lite.course.shortcuts import SHORTCUTS
-from pcm_lite.course.student import stub_source
+from pcm_lite.course.student import points_of, stub_source, student_notebook
+from pcm_lite.utils import atomic_write_text
 
 
 @dataclass
@@ -197,16 +201,48 @@ def verify_exercises(
     return report
 
 
-def grade(
-    nb_path: str | os.PathLike, timeout: int = CELL_TIMEOUT_S, cwd: str | os.PathLike | None = None
-) -> list[dict]:
-    """Run a (student's) notebook top to bottom in a fresh kernel and report each ``check`` cell.
+def instructor_checks(source: str | os.PathLike) -> dict[str, tuple[str, float]]:
+    """The instructor's check cells of a notebook by the cell id they carry in the student version.
 
-    Errors never stop the run (``allow_errors``), so every exercise is graded. One dict per check cell:
-    ``{"cell": index, "passed": bool, "error": "Ename: message" or ""}``.
+    ``{id: (full check source, hidden tests included; points)}``. The student version's ids are a hash of each
+    cell (:func:`pcm_lite.course.notebook_io.stable_ids`), so the copy a learner was handed and this rebuild
+    agree, and :func:`grade` can put the instructor's checks back into a submission.
+    """
+    nb = strip(load(source))
+    kept = [c for c in nb.cells if "instructor" not in tags_of(c)]
+    handed = stable_ids(student_notebook(nb, where=str(source)))
+    return {
+        stu["id"]: (full.source, points_of(full.source))
+        for full, stu in zip(kept, handed.cells)
+        if "check" in tags_of(full)
+    }
+
+
+def grade(
+    nb_path: str | os.PathLike,
+    timeout: int = CELL_TIMEOUT_S,
+    cwd: str | os.PathLike | None = None,
+    source: str | os.PathLike | None = None,
+) -> list[dict]:
+    """Run a (student's) notebook top to bottom in a fresh kernel and score each check cell.
+
+    With ``source`` (the instructor notebook), every check cell is first replaced, by cell id, with the
+    instructor's version (:func:`instructor_checks`, hidden tests included), so a submission that rewrote or
+    deleted its checks scores as if it had not; without it, the submission's own ``check`` cells are run.
+    Errors never stop the run (``allow_errors``), so every exercise is graded. One dict per check:
+    ``{"cell", "id", "points", "max_points", "passed", "error"}`` (``cell`` None for a deleted check).
     """
     nb_path = Path(nb_path)
     nb = strip(load(nb_path))
+    nb.nbformat_minor = max(nb.nbformat_minor, 5)
+    wanted = instructor_checks(source) if source is not None else None
+    if wanted is not None:
+        for cell in nb.cells:
+            if cell.get("id") in wanted:
+                cell.cell_type, cell.source = "code", wanted[cell["id"]][0]
+                cell.setdefault("outputs", [])
+                cell.setdefault("execution_count", None)
+                cell.metadata["tags"] = sorted(set(tags_of(cell)) | {"check"})
     client = NotebookClient(
         nb,
         timeout=timeout,
@@ -215,12 +251,40 @@ def grade(
         resources={"metadata": {"path": str(cwd or nb_path.parent)}},
     )
     client.execute()
-    rows = []
+    rows, seen = [], set()
     for i, cell in enumerate(nb.cells):
-        if "check" in tags_of(cell):
-            err = cell_error(cell)
-            ran = cell.get("execution_count") is not None
-            rows.append(
-                {"cell": i, "passed": ran and err is None, "error": err or ("" if ran else "not run")}
-            )
+        cid = cell.get("id")
+        if wanted is not None and cid not in wanted:
+            continue
+        if wanted is None and "check" not in tags_of(cell):
+            continue
+        seen.add(cid)
+        err = cell_error(cell)
+        ran = cell.get("execution_count") is not None
+        points = wanted[cid][1] if wanted is not None else points_of(cell.source)
+        ok = ran and err is None
+        rows.append({"cell": i, "id": cid, "points": points if ok else 0.0, "max_points": points,
+                     "passed": ok, "error": err or ("" if ran else "not run")})
+    for cid, (_, points) in (wanted or {}).items():
+        if cid not in seen:
+            rows.append({"cell": None, "id": cid, "points": 0.0, "max_points": points, "passed": False,
+                         "error": "check cell missing from the submission"})
     return rows
+
+
+def write_gradebook(results: dict[str, list[dict]], path: str | os.PathLike) -> Path:
+    """Write ``{submission: grade rows}`` as a CSV gradebook: one row per submission, its score, the maximum,
+    then the points of each check (columns by cell id, in first-seen order). Returns the path."""
+    ids: list[str] = []
+    for rows in results.values():
+        ids += [r["id"] for r in rows if r["id"] not in ids]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["submission", "score", "max_score", *ids])
+    for name, rows in results.items():
+        by_id = {r["id"]: r["points"] for r in rows}
+        w.writerow([name, sum(r["points"] for r in rows), sum(r["max_points"] for r in rows),
+                    *(by_id.get(i, "") for i in ids)])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(path, buf.getvalue())

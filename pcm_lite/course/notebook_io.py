@@ -65,14 +65,19 @@ def strip(nb: NotebookNode) -> NotebookNode:
     return nb
 
 
-def _stable_ids(nb: NotebookNode) -> None:
-    """Cell ids from a hash of each cell's type and source, so that a rebuild gives a small diff."""
+def stable_ids(nb: NotebookNode) -> NotebookNode:
+    """Give every cell an id from a hash of its type and source (small diffs on a rebuild); returns ``nb``.
+
+    Deterministic: the student version built twice has the same ids, which is how grading finds the
+    instructor's check cells in a submission.
+    """
     seen: dict[str, int] = {}
     for cell in nb.cells:
         h = hashlib.sha1(f"{cell.cell_type}\0{cell.source}".encode()).hexdigest()[:8]
         n = seen.get(h, 0)
         seen[h] = n + 1
         cell["id"] = h if n == 0 else f"{h}-{n}"
+    return nb
 
 
 def save(nb: NotebookNode, path: str | os.PathLike) -> Path:
@@ -84,7 +89,7 @@ def save(nb: NotebookNode, path: str | os.PathLike) -> Path:
     path = Path(path)
     nb = strip(nb)
     nb.nbformat, nb.nbformat_minor = 4, 5
-    _stable_ids(nb)
+    stable_ids(nb)
     nbformat.validate(nb)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = nbformat.writes(nb)

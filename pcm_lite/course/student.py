@@ -16,12 +16,42 @@ from pathlib import Path
 from nbformat import NotebookNode
 
 from pcm_lite.course.catalog import list_notebooks
-from pcm_lite.course.hygiene import BEGIN_SOLUTION, END_SOLUTION, exercise_pairs, solution_problems
+from pcm_lite.course.hygiene import (
+    BEGIN_SOLUTION,
+    END_SOLUTION,
+    exercise_name,
+    exercise_pairs,
+    solution_problems,
+)
 from pcm_lite.course.notebook_io import load, save, strip, tags_of
 
 #: nbgrader's default Python stub and text stub.
 CODE_STUB = "# YOUR CODE HERE\nraise NotImplementedError()"
 TEXT_STUB = "YOUR ANSWER HERE"
+#: nbgrader's delimiters of the part of a check cell that learners do not see (graded all the same)
+BEGIN_HIDDEN = "### BEGIN HIDDEN TESTS"
+END_HIDDEN = "### END HIDDEN TESTS"
+#: a check cell's points: a line ``# points: 2`` (default 1)
+POINTS_RE = re.compile(r"^\s*#\s*points\s*[:=]\s*(\d+(?:\.\d+)?)\s*$", re.MULTILINE)
+
+
+def points_of(source: str) -> float:
+    """The points of a check cell: its ``# points: N`` line, else 1."""
+    m = POINTS_RE.search(source)
+    return float(m.group(1)) if m else 1.0
+
+
+def hide_tests(source: str) -> str:
+    """``source`` without its ``### BEGIN HIDDEN TESTS`` .. ``### END HIDDEN TESTS`` regions (as nbgrader)."""
+    out, inside = [], False
+    for line in source.split("\n"):
+        if BEGIN_HIDDEN in line:
+            inside = True
+        elif END_HIDDEN in line:
+            inside = False
+        elif not inside:
+            out.append(line)
+    return "\n".join(out)
 
 
 def stub_source(source: str, stub: str = CODE_STUB) -> str:
@@ -46,7 +76,7 @@ def stub_source(source: str, stub: str = CODE_STUB) -> str:
 
 
 def student_notebook(nb: NotebookNode, where: str = "notebook") -> NotebookNode:
-    """The student version of ``nb``: stubs for solutions, no ``instructor`` cells, outputs stripped.
+    """The student version of ``nb``: solution stubs, no ``instructor`` cells, no hidden tests, no outputs.
 
     Stub cells and the check cell after each stub are tagged ``raises-exception``: nbval (CI), nbclient and
     JupyterLab's "Run All" then carry on past an unsolved exercise, so every other cell still runs.
@@ -69,6 +99,8 @@ def student_notebook(nb: NotebookNode, where: str = "notebook") -> NotebookNode:
                 tags.append("raises-exception")
                 if pairs.get(i) is not None:
                     raise_next.add(pairs[i])
+        if "check" in tags:
+            cell.source = hide_tests(cell.source)
         if i in raise_next and "raises-exception" not in tags:
             tags.append("raises-exception")
         if tags:
@@ -98,25 +130,32 @@ def build_student(
 def nbgrader_notebook(nb: NotebookNode) -> NotebookNode:
     """A copy of the instructor notebook with nbgrader cell metadata, for ``nbgrader generate_assignment``.
 
-    ``solution`` -> autograded answer (solution, not graded); ``check`` -> autograder tests (graded, 1 point);
-    ``instructor`` cells are removed (nbgrader has no such type); other cells are left unlocked.
+    ``solution`` -> autograded answer (``solution: true``); ``check`` -> autograder tests (``grade: true``,
+    locked, :func:`points_of` points; its hidden-test regions stay, nbgrader removes them from the release);
+    ``instructor`` cells are removed (nbgrader has no such type); other cells carry no nbgrader metadata.
+    Grade ids are ``<exercise name>`` / ``test-<exercise name>`` (the cell index added where a name repeats),
+    so that a rebuild after an edit keeps them. :func:`pcm_lite.course.notebook_io.save` keeps the metadata.
     """
     nb = strip(nb)
     nb.cells = [c for c in nb.cells if "instructor" not in tags_of(c)]
+    checks = {c: s for s, c in exercise_pairs(nb) if c is not None}
+    used: set[str] = set()
+
+    def grade_id(base: str, i: int) -> str:
+        gid = re.sub(r"[^A-Za-z0-9_-]", "-", base) or f"cell-{i:03d}"
+        gid = gid if gid not in used else f"{gid}-{i:03d}"
+        used.add(gid)
+        return gid
+
     for i, cell in enumerate(nb.cells):
         tags = tags_of(cell)
-        meta = {
-            "schema_version": 3,
-            "grade_id": f"cell-{i:03d}",
-            "locked": False,
-            "solution": False,
-            "grade": False,
-            "task": False,
-        }
+        meta = {"schema_version": 3, "locked": False, "solution": False, "grade": False, "task": False}
         if "solution" in tags:
-            meta.update(solution=True)
+            meta.update(solution=True, grade_id=grade_id(exercise_name(cell.source) or f"cell-{i:03d}", i))
         elif "check" in tags:
-            meta.update(grade=True, locked=True, points=1)
+            name = exercise_name(nb.cells[checks[i]].source) if i in checks else ""
+            meta.update(grade=True, locked=True, points=points_of(cell.source),
+                        grade_id=grade_id(f"test-{name}" if name else f"test-cell-{i:03d}", i))
         else:
             continue
         cell.metadata["nbgrader"] = meta
