@@ -390,3 +390,25 @@ def qualitative_figure(
             preds[name] = model.eval()(batch)
         preds["CTRV"] = make_baseline("ctrv", cfg.model.num_modes)(batch)
     return plot_predictions(batch, preds, path)
+
+
+def plot_overlap(hists: dict[str, dict[str, np.ndarray]], source: str, bins: dict[str, np.ndarray],
+                 path=None):
+    """Two panels: the share of test futures per |heading change| bin and per speed-at-t_H bin, one step line
+    per dataset (the source drawn thick), from :func:`pcm_lite.experiments.shift.overlap_rows`."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.4))
+    panels = (("heading", "|heading change| over the future (°)"), ("speed", "speed at t_H (m/s)"))
+    for ax, (key, xlabel) in zip(axes, panels):
+        edges = bins[key]
+        for name, h in hists.items():
+            main = name == source
+            ax.step(edges[:-1], h[key], where="post", lw=2.4 if main else 1.1,
+                    color="k" if main else None, label=f"{name} (source)" if main else name)
+        ax.set(xlabel=xlabel, ylabel="share of test samples")
+        _from_zero(ax, [float(h[key].max()) for h in hists.values()])
+    axes[0].set_title("Manoeuvres: source vs target test futures", fontsize=10)
+    axes[1].set_title("Speeds: source vs target", fontsize=10)
+    _outside_legend(axes[1])
+    fig.tight_layout()
+    return _finish(fig, path)

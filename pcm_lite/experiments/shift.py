@@ -85,7 +85,7 @@ def overlap_rows(test_sets: dict[str, Path], source: str, cfg: FeatureConfig) ->
     rows = []
     for name, s in stats.items():
         rows.append({
-            "dataset": f"{name} (source)" if name == source else name,
+            "dataset": f"{name} (in-domain)" if name == source else name,
             "n": int(len(s["heading"])),
             "heading_overlap": overlap(hists[name]["heading"], hists[source]["heading"]),
             "speed_overlap": overlap(hists[name]["speed"], hists[source]["speed"]),

@@ -101,21 +101,27 @@ def count_text(c: dict) -> str:
                      for split, v in c.items())
 
 
-#: the full reproduction's targets: PCM-lite's unseen minFDE6 this far below Wayformer-lite's (the paper's
-#: nuPlan -> nuScenes margin is 16 %) and below constant velocity's
-TARGET_VS_WAYFORMER = 0.10
-TARGET_VS_CV = 0.30
+#: the project's goals for the full reproduction: PCM-lite's minFDE6 on the all-factors target at most
+#: 0.85 x Wayformer-lite's (the paper's nuPlan -> nuScenes margin is 16 %) and 0.8 x constant velocity's
+TARGET_VS_WAYFORMER = 0.15
+TARGET_VS_CV = 0.20
 
 
-def headline_numbers(summary: dict) -> dict:
-    """The headline comparison: PCM-lite's unseen minFDE6 against Wayformer-lite's and constant velocity's.
+def headline_numbers(summary: dict, target: str | None = None) -> dict:
+    """The headline comparison: PCM-lite's minFDE6 against Wayformer-lite's and constant velocity's, on the
+    test set ``target`` (e.g. the all-factors target) or, when ``None``, averaged over the unseen sets.
 
     ``margin_*`` is :func:`relative_margin` (positive: PCM-lite lower); ``reaches_*`` compares it with
     :data:`TARGET_VS_WAYFORMER` / :data:`TARGET_VS_CV`, which only a full-scale run can meaningfully reach.
     """
-    get = lambda name: summary.get(name, {}).get("unseen", {}).get("minFDE6", (float("nan"),))[0]
+    def get(name: str) -> float:
+        s = summary.get(name, {})
+        where = s.get("cities", {}).get(target, {}) if target is not None else s.get("unseen", {})
+        return where.get("minFDE6", (float("nan"),))[0]
+
     pcm, wf, cv = get("PCM-lite"), get("Wayformer-lite"), get("Constant velocity")
     return {
+        "target": target or "unseen mean",
         "pcm_minFDE6": pcm,
         "wayformer_minFDE6": wf,
         "cv_minFDE6": cv,
