@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 from pcm_lite import paths
-from pcm_lite.cli.common import CLIError, positive_int
+from pcm_lite.cli.common import CLIError, check_database, positive_int
 from pcm_lite.data.synthetic import CITIES
 from pcm_lite.experiments.plans import full_plan, quick_plan, tiny_plan
 from pcm_lite.experiments.reproduce import latency_table, reproduce
@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="use ROOT/<name>/{train,test} ScenarioNet databases (e.g. real converted data) "
         "instead of the bundled cities (default: the bundled or generated cities)",
     )
+    parser.add_argument("--real", nargs="+", default=None, metavar="DIR",
+                        help="real ScenarioNet folders (databases or folders of them) added as "
+                             "unseen domains: sim-to-real and real-to-real tables, counted (default: none)")
     parser.add_argument("--source", default=None,
                         help="training city, or with --data-root a <name> under ROOT (default: the first)")
     parser.add_argument("--epochs", type=positive_int, default=None,
@@ -119,7 +122,9 @@ def run(args: argparse.Namespace) -> int:
             print(res["text"])
             print(f"wrote {res['markdown']} and {res['csv']}")
             return 0
-    res = reproduce(plan, out, jobs=jobs, progress=not args.no_progress, figures_dir=args.figures, skip=skip)
+    real = [check_database("--real", d) for d in args.real] if args.real else ()
+    res = reproduce(plan, out, jobs=jobs, progress=not args.no_progress, figures_dir=args.figures, skip=skip,
+                    real=real)
     print("\n" + res["closing"])
     print(f"wall time {res['walls']['total']:.0f} s; summary: {res['summary']}")
     return 0
