@@ -30,6 +30,7 @@ from pcm_lite.evaluation.evaluate import fmt, make_baseline
 from pcm_lite.experiments import figures as viz_results
 from pcm_lite.experiments.figures import qualitative_figure
 from pcm_lite.experiments.plans import ABLATION_ROWS, LEARNED, PHYSICS, Plan, prepare_data
+from pcm_lite.experiments.real import real_tables
 from pcm_lite.experiments.runs import RunRegistry, baseline_results, per_seed_results, sweep_rows, warm_cache
 from pcm_lite.experiments.tables import (
     METRIC_COLUMNS,
@@ -54,8 +55,12 @@ def reproduce(
     progress: bool = True,
     figures_dir: str | Path | None = None,
     skip: Sequence[str] = (),
+    real: Sequence[str | Path] = (),
 ) -> dict:
     """Run every experiment of the plan and write tables, figures and ``SUMMARY.md`` to ``out_dir``.
+
+    ``real``: real ScenarioNet folders added as unseen domains (:func:`pcm_lite.experiments.real.real_tables`:
+    sim-to-real, real-to-real and motion tables, each with counts and a smoke-check warning).
 
     ``skip`` may name ``ablation``, ``k``, ``lambda``, ``manoeuvre``, ``latency``, ``figures``. Returns a
     dict of the headline numbers, the wall times and the written files.
@@ -206,6 +211,11 @@ def reproduce(
         )
         viz_results.plot_sweep(rows, param, fig_dir / f"{stem}.png", noise=seed_noise(tabs["summary"]))
     walls["tables"] = time.perf_counter() - t - walls["baselines"]
+
+    if real:  # real folders as unseen domains of every zero-shot model and baseline
+        t = time.perf_counter()
+        written.update(real_tables(plan, reg, zs_keys, real, out_dir, quick_note, progress=progress))
+        walls["real data"] = time.perf_counter() - t
 
     if "manoeuvre" not in skip:  # where the zero-shot error lies: minFDE6 by city and manoeuvre
         t = time.perf_counter()
