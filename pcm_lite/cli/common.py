@@ -22,6 +22,7 @@ from typing import NoReturn
 
 from pcm_lite.data.canonical import ScenarioFormatError
 from pcm_lite.data.scenarionet import MissingScenarioFilesError, NoDatabaseError, resolve_databases
+from pcm_lite.data.shards import is_cache
 
 
 class CLIError(Exception):
@@ -201,6 +202,11 @@ def check_database(flag: str, folder: str | Path, hint: str = "", announce: bool
         plural = "s" if len(dbs) != 1 else ""
         print(f"{flag} {p}: {len(dbs)} ScenarioNet database{plural}: {names}", flush=True)
     return p
+
+
+def check_data(flag: str, folder: str | Path, hint: str = "") -> Path:
+    """A cache folder written by ``pcm-lite preprocess`` as it is, else :func:`check_database`."""
+    return Path(folder) if is_cache(folder) else check_database(flag, folder, hint)
 
 
 def _relative(db: Path, root: Path) -> str:

@@ -18,7 +18,7 @@ import dataclasses
 from pathlib import Path
 
 from pcm_lite import paths
-from pcm_lite.cli.common import CLIError, check_database, nonnegative_int, positive_int
+from pcm_lite.cli.common import CLIError, check_data, nonnegative_int, positive_int
 from pcm_lite.config import PRESETS
 from pcm_lite.data.targets import TARGET_RULES
 from pcm_lite.evaluation.evaluate import (
@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     who.add_argument("--baseline", choices=list(BASELINES), default=None,
                      help="cv (constant velocity) or ctrv (default: none; give this or --checkpoint)")
     parser.add_argument("--data", nargs="+", required=True, metavar="DIR",
-                        help="ScenarioNet folder(s) to evaluate on (required, no default)")
+                        help="ScenarioNet folder(s) or pcm-lite preprocess cache folder(s) to evaluate on "
+                             "(required, no default)")
     parser.add_argument("--out", default=None, help="output folder (default: results/eval)")
     parser.add_argument("--name", default=None, help="file stem (default: the model or baseline name)")
     parser.add_argument("--config", default=None, choices=sorted(PRESETS),
@@ -63,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Evaluate, write JSON + markdown, print the table."""
     training_threads(args.threads)
-    folders = [check_database("--data", f) for f in args.data]
+    folders = [check_data("--data", f) for f in args.data]
     if args.checkpoint and args.config:
         raise CLIError("--config applies to --baseline only",
                        "drop --config: a checkpoint brings its own config")

@@ -20,6 +20,7 @@ from pcm_lite.cli.common import HelpFormatter, Parser, error_line
 COMMANDS: dict[str, tuple[str, str]] = {
     "make-data": ("make_data", "generate synthetic multi-city ScenarioNet databases"),
     "inspect": ("inspect", "print counts of a ScenarioNet folder and optionally draw a scene"),
+    "preprocess": ("preprocess", "featurise ScenarioNet folders in parallel into memory-mappable shards"),
     "train": ("train", "train PCM (or an ablation) on ScenarioNet folders"),
     "evaluate": ("evaluate", "evaluate a checkpoint or a baseline on ScenarioNet folders"),
     "reproduce": ("reproduce", "run the paper's experiments at laptop scale (the main job)"),

@@ -5,6 +5,12 @@
     pcm-lite train --city <city> --epochs 4 --out runs/pcm_city     # bundled data/sample/<city>/train
     pcm-lite train --data /path/to/scenarionet_db --model wayformer --out runs/wf
     pcm-lite train --resume runs/pcm_city/last.pt --out runs/pcm_city
+    pcm-lite train --data /cache/nuscenes_train --config paper         # a pcm-lite preprocess folder
+    torchrun --nproc_per_node=2 -m pcm_lite train --data /cache/db --out runs/ddp   # data parallel
+
+Under ``torchrun`` every process joins the process group (:func:`pcm_lite.training.loop.distributed`:
+gloo on CPUs, NCCL on GPUs), ``--batch-size`` is per process (the global batch is N times it) and rank 0
+writes the checkpoints and prints.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from pathlib import Path
 from pcm_lite import paths
 from pcm_lite.cli.common import (
     CLIError,
+    check_data,
     check_database,
     nonnegative_float,
     open_unit_float,
@@ -27,6 +34,7 @@ from pcm_lite.config import PRESETS, Config, get_config
 from pcm_lite.data.synthetic import CITIES
 from pcm_lite.model.checkpoint import read_checkpoint
 from pcm_lite.model.pcm import MODEL_ALIASES, MODEL_VARIANTS, variant_name
+from pcm_lite.training.distributed import distributed
 from pcm_lite.training.loop import train
 
 HELP = "train PCM (or an ablation) on ScenarioNet folders"
@@ -55,12 +63,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                 f"paper {getattr(paper.train, field)})")
 
     parser.add_argument("--data", nargs="+", default=None, metavar="DIR",
-                        help="training ScenarioNet folder(s) (default: none; give --data or --city)")
+                        help="training ScenarioNet folder(s) or pcm-lite preprocess cache folder(s) "
+                             "(default: none; give --data or --city)")
     parser.add_argument("--city", default=None, choices=list(CITIES),
                         help="train on the bundled data/sample/<city>/train instead of --data "
                              "(default: none)")
     parser.add_argument("--val", nargs="+", default=None, metavar="DIR",
-                        help="validation folder(s) (default: hold out train.val_fraction of the scenarios)")
+                        help="validation folder(s), ScenarioNet or cache (default: hold out "
+                             "train.val_fraction of the scenarios)")
     parser.add_argument(
         "--config", default=None, choices=sorted(PRESETS),
         help=f"config preset (default: lite). paper is the paper's full size and slow on a CPU: about "
@@ -145,7 +155,7 @@ def _folders(args: argparse.Namespace) -> list[Path]:
         raise CLIError("give exactly one of --data DIR... or --city CITY",
                        f"--city takes the bundled data/sample/<city>/train; cities: {', '.join(CITIES)}")
     if args.data:
-        return [check_database("--data", f) for f in args.data]
+        return [check_data("--data", f) for f in args.data]
     return [check_database(f"--city {args.city}:", paths.sample_dir() / args.city / "train",
                            hint="regenerate the bundled data with pcm-lite make-data --sample")]
 
@@ -153,7 +163,7 @@ def _folders(args: argparse.Namespace) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     """Train and print where the checkpoints and logs are (and what was skipped)."""
     folders = _folders(args)
-    val = [check_database("--val", f) for f in args.val] if args.val else None
+    val = [check_data("--val", f) for f in args.val] if args.val else None
     cfg, model_name = config_from_args(args)
     if cfg.name == "paper":
         s, gb = paper_cost(cfg.train.batch_size)
@@ -161,18 +171,21 @@ def run(args: argparse.Namespace) -> int:
               f"per step at batch {cfg.train.batch_size} on one core (measured with pcm-lite bench train); "
               f"the lite preset takes about 0.2 s per step", file=sys.stderr, flush=True)
     out = Path(args.out) if args.out else (Path(args.resume).parent if args.resume else None)
-    res = train(
-        cfg,
-        folders,
-        val_folders=val,
-        out_dir=out,
-        resume=args.resume,
-        model_name=model_name,
-        max_steps=args.max_steps,
-        threads=args.threads,
-        progress=not args.no_progress,
-        allow_data_change=args.allow_data_change,
-    )
+    with distributed() as (rank, _):
+        res = train(
+            cfg,
+            folders,
+            val_folders=val,
+            out_dir=out,
+            resume=args.resume,
+            model_name=model_name,
+            max_steps=args.max_steps,
+            threads=args.threads,
+            progress=not args.no_progress,
+            allow_data_change=args.allow_data_change,
+        )
+    if rank != 0:
+        return 0
     b = res["best_metrics"]
     print(
         f"trained {res['steps']} of {res['total_steps']} steps (this run: {res['wall_s']:.0f} s) on "

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from pcm_lite.config import Config, get_config
-from pcm_lite.data.dataset import ScenarioDataset, make_loader
+from pcm_lite.data.dataset import make_loader
+from pcm_lite.data.shards import open_dataset
 from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS, aggregate, compute_metrics
 from pcm_lite.evaluation.motion import motion_labels, motion_markdown, motion_table
 from pcm_lite.model.checkpoint import load_checkpoint
@@ -131,7 +132,7 @@ def evaluate(
     cfg = cfg or get_config("lite")
     if dataset is None:
         folders = [folders] if isinstance(folders, (str, Path)) else list(folders)
-        dataset = ScenarioDataset([Path(f) for f in folders], cfg.features, verbose=verbose)
+        dataset = open_dataset([Path(f) for f in folders], cfg.features, verbose=verbose)
     loader = make_loader(dataset, batch_size=batch_size, shuffle=False)
     per, metas = score_loader(predictor, loader, map_radius=cfg.features.map_radius)
     groups = [group_of(m) for m in metas]

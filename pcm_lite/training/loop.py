@@ -38,7 +38,6 @@ import io
 import json
 import math
 import numbers
-import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -50,12 +49,14 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from pcm_lite.config import Config
-from pcm_lite.data.dataset import ScenarioDataset, collate, scene_key
+from pcm_lite.data.dataset import collate, scene_key
+from pcm_lite.data.shards import open_dataset
 from pcm_lite.evaluation.evaluate import score_loader
 from pcm_lite.model.checkpoint import RunLock, read_checkpoint, save_checkpoint
 from pcm_lite.model.losses import gmm_loss, pcm_loss
 from pcm_lite.model.pcm import build, resolve_config
 from pcm_lite.paths import repo_root
+from pcm_lite.training.distributed import all_ranks, dist_info, resolve_device
 from pcm_lite.training.resume import (
     config_diff,
     data_changes,
@@ -145,25 +146,30 @@ def _collate_default():
 
 
 def as_dataset(data, cfg: Config, verbose: bool = True):
-    """A ScenarioNet folder, a list of folders, or an already built ``Dataset`` -> a ``Dataset`` of sample
-    dicts."""
+    """A ScenarioNet folder, a cache folder (``pcm-lite preprocess``: streamed from its shards), a list of
+    either, or an already built ``Dataset`` -> a ``Dataset`` of sample dicts
+    (:func:`pcm_lite.data.shards.open_dataset`)."""
     if data is None:
         return None
     if isinstance(data, (str, Path)):
         data = [data]
     if isinstance(data, (list, tuple)) and all(isinstance(x, (str, Path)) for x in data):
-        return ScenarioDataset([Path(x) for x in data], cfg.features, verbose=verbose)
+        return open_dataset([Path(x) for x in data], cfg.features, verbose=verbose)
     return data
 
 
 def sample_meta(dataset, collate_fn: Callable | None = None) -> list[dict]:
     """The meta dict (scenario_id, track_id, city, ...) of every sample of ``dataset``.
 
-    Uses a sample's ``'meta'`` entry when it has one, else collates the single sample.
+    Uses the dataset's ``meta`` (a list, or a lazy sequence such as a
+    :class:`~pcm_lite.data.shards.ShardDataset`'s, returned as it is so that nothing is held in memory), else
+    a sample's ``'meta'`` entry when it has one, else collates the single sample.
     """
     known = getattr(dataset, "meta", None)
     if isinstance(known, list) and len(known) == len(dataset):
         return [dict(m) for m in known]
+    if isinstance(known, Sequence) and not isinstance(known, (str, bytes)) and len(known) == len(dataset):
+        return known
     collate_fn = collate_fn or _collate_default()
     metas = []
     for i in range(len(dataset)):
@@ -179,21 +185,35 @@ def _scenario_key(m: dict) -> str:
     return scene_key(m)  # dataset/city/recording: every window of one recording on the same side
 
 
-def split_by_scenario(metas: Sequence[dict], val_fraction: float) -> tuple[list[int], list[int]]:
+def split_by_scenario(metas: Sequence[dict], val_fraction: float,
+                      keys: Sequence[str] | None = None) -> tuple[list[int], list[int]]:
     """Sample indices ``(train, val)``; ``val`` holds the ``val_fraction`` of scenarios with the smallest
     hash.
 
     Deterministic and independent of the seed and of the order of the files. At least one scenario stays on
-    each side when there are two or more.
+    each side when there are two or more. ``keys``: each sample's scenario key when already known
+    (:func:`scenario_keys`), else computed from ``metas``.
     """
-    keys = sorted({_scenario_key(m) for m in metas}, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
-    n_val = int(round(val_fraction * len(keys))) if val_fraction > 0 else 0
-    if val_fraction > 0 and len(keys) >= 2:
-        n_val = min(max(n_val, 1), len(keys) - 1)
-    val_keys = set(keys[:n_val])
-    train_idx = [i for i, m in enumerate(metas) if _scenario_key(m) not in val_keys]
-    val_idx = [i for i, m in enumerate(metas) if _scenario_key(m) in val_keys]
+    per = list(keys) if keys is not None else [_scenario_key(m) for m in metas]
+    ranked = sorted(set(per), key=lambda k: hashlib.sha256(k.encode()).hexdigest())
+    n_val = int(round(val_fraction * len(ranked))) if val_fraction > 0 else 0
+    if val_fraction > 0 and len(ranked) >= 2:
+        n_val = min(max(n_val, 1), len(ranked) - 1)
+    val_keys = set(ranked[:n_val])
+    train_idx = [i for i, k in enumerate(per) if k not in val_keys]
+    val_idx = [i for i, k in enumerate(per) if k in val_keys]
     return train_idx, val_idx
+
+
+def scenario_keys(dataset, metas: Sequence[dict]) -> list[str]:
+    """Each sample's ``dataset/city/scenario_id``: from a cache's scenario table when the dataset has one
+    (no meta decoded), else from ``metas``."""
+    table = getattr(dataset, "scenarios", None)
+    rows = getattr(dataset, "sample_scenarios", None)
+    if isinstance(table, list) and callable(rows):
+        keys = [_scenario_key(t) for t in table]
+        return [keys[j] for j in rows()]
+    return [_scenario_key(m) for m in metas]
 
 
 def _derived_seed(seed: int, epoch: int, stream: int) -> int:
@@ -242,23 +262,25 @@ def train_step(model: nn.Module, batch, optimizer, scheduler, loss_fn: Callable,
 
     Raises :class:`NonFiniteLossError` (naming ``where`` and the batch's scenario:track ids) *before* the
     optimiser step when the loss or the gradient norm is NaN/inf, so no NaN ever reaches the weights.
-    ``world > 1``: the check is agreed on by all ranks (all stop together). Returns floats ``loss``,
-    ``grad_norm``, ``lr`` (the rate used by this step) and ``parts`` (the loss terms).
+    ``world > 1``: the check is agreed on by all ranks (all stop together) and ``loss`` is the mean over the
+    ranks (the loss of the global batch). Returns floats ``loss``, ``grad_norm``, ``lr`` (the rate used by
+    this step) and ``parts`` (the loss terms, of this rank's batch).
     """
     last = Path(checkpoint) if checkpoint is not None else Path("<none>")
     out = model(batch)
     loss, parts = loss_fn(out, batch)
-    _finite_or_raise(_all_ranks(loss.detach(), world), "loss", where or "this step", batch, last)
+    checked, mean_loss = all_ranks(loss.detach(), world)
+    _finite_or_raise(checked, "loss", where or "this step", batch, last)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     params = [p for g in optimizer.param_groups for p in g["params"]]
     gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
-    _finite_or_raise(_all_ranks(gnorm.detach(), world), "gradient norm", where or "this step", batch, last)
+    _finite_or_raise(all_ranks(gnorm.detach(), world)[0], "gradient norm", where or "this step", batch, last)
     lr = float(scheduler.get_last_lr()[0] if scheduler is not None else optimizer.param_groups[0]["lr"])
     optimizer.step()
     if scheduler is not None:
         scheduler.step()
-    return {"loss": float(loss.detach()), "grad_norm": float(gnorm), "lr": lr,
+    return {"loss": float(mean_loss), "grad_norm": float(gnorm), "lr": lr,
             "parts": {k: float(v) for k, v in (parts or {}).items()}}
 
 
@@ -319,7 +341,7 @@ def train(
     ``best.pt`` before the ``last.pt`` that records it, so a crash at any point leaves a consistent folder.
     """
     check_train_config(cfg, max_steps)
-    rank, _ = _dist_info()
+    rank, _ = dist_info()
     out_dir = Path(out_dir) if out_dir is not None else _default_out_dir(cfg, model_name)
     out_dir.mkdir(parents=True, exist_ok=True)
     with RunLock(out_dir) if rank == 0 else contextlib.nullcontext():
@@ -331,11 +353,15 @@ def train(
                     allow_data_change=allow_data_change)
 
 
+def _fingerprint(ds, metas) -> dict:
+    listing = ds.file_listing() if callable(getattr(ds, "file_listing", None)) else None
+    return data_fingerprint(metas, getattr(ds, "folders", None), listing=listing)
+
+
 def _fingerprints(train_ds, val_ds, val_folders, collate_fn, train_metas) -> dict:
-    folders = getattr(train_ds, "folders", None)
-    fp = {"train": data_fingerprint(train_metas, folders), "val": None}
+    fp = {"train": _fingerprint(train_ds, train_metas), "val": None}
     if val_folders is not None:
-        fp["val"] = data_fingerprint(sample_meta(val_ds, collate_fn), getattr(val_ds, "folders", None))
+        fp["val"] = _fingerprint(val_ds, sample_meta(val_ds, collate_fn))
     return fp
 
 
@@ -344,8 +370,8 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
     """The body of :func:`train`, run while holding the lock of ``out_dir``."""
     t_start = time.perf_counter()
     training_threads(threads)
-    rank, world = _dist_info()
-    device = _resolve_device(device)
+    rank, world = dist_info()
+    device = resolve_device(device)
     cfg = resolve_config(cfg, model_name)
     collate_fn = collate_fn or _collate_default()
     ckpt = None
@@ -356,16 +382,17 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
             raise ValueError(f"cannot resume from {resume}: the config differs: " + "; ".join(diff))
 
     # ---- data ----------------------------------------------------------------------------------------------
-    train_ds = as_dataset(train_folders, cfg, verbose=progress)
+    train_ds = as_dataset(train_folders, cfg, verbose=progress and rank == 0)
     if len(train_ds) == 0:
         raise ValueError(f"no training samples in {train_folders}")
     train_metas = sample_meta(train_ds, collate_fn)
     if val_folders is not None:
-        val_ds = as_dataset(val_folders, cfg, verbose=progress)
+        val_ds = as_dataset(val_folders, cfg, verbose=progress and rank == 0)
         train_idx, val_idx = list(range(len(train_ds))), list(range(len(val_ds)))
     else:
         val_ds = train_ds
-        train_idx, val_idx = split_by_scenario(train_metas, cfg.train.val_fraction)
+        train_idx, val_idx = split_by_scenario(train_metas, cfg.train.val_fraction,
+                                               scenario_keys(train_ds, train_metas))
     data_fp = _fingerprints(train_ds, val_ds, val_folders, collate_fn, train_metas)
     if ckpt is not None and "data" in ckpt and not allow_data_change:
         changed = [c for part in ("train", "val")
@@ -489,31 +516,6 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
         "n_train": len(train_idx), "n_val": len(val_idx), "wall_s": time.perf_counter() - t_start,
         "completed": gstep >= total_steps, "skipped": skipped,
     }
-
-
-def _dist_info() -> tuple[int, int]:
-    """(rank, world size) of an initialised torch.distributed process group, else (0, 1)."""
-    d = torch.distributed
-    if d.is_available() and d.is_initialized():
-        return d.get_rank(), d.get_world_size()
-    return 0, 1
-
-
-def _resolve_device(device) -> torch.device:
-    if device is not None:
-        return torch.device(device)
-    if torch.cuda.is_available():
-        return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
-    return torch.device("cpu")
-
-
-def _all_ranks(value: torch.Tensor, world: int) -> torch.Tensor:
-    """``value`` if finite on every rank, else NaN on every rank (so that all ranks stop together)."""
-    if world == 1:
-        return value
-    bad = (~torch.isfinite(value)).any().float().reshape(1)
-    torch.distributed.all_reduce(bad)
-    return value if float(bad) == 0 else torch.full_like(value, float("nan"))
 
 
 def _cpu(state: dict) -> dict:

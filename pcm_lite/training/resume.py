@@ -84,15 +84,19 @@ def _file_listing(folders: Sequence[Path]) -> list[list] | None:
     return rows
 
 
-def data_fingerprint(metas: Sequence[dict], folders: Sequence[str | Path] | None = None) -> dict:
+def data_fingerprint(metas: Sequence[dict], folders: Sequence[str | Path] | None = None,
+                     listing: list[list] | None = None) -> dict:
     """What a resumed run must find again: the samples (count and a hash of their scenario/track ids) and,
     when the data come from ScenarioNet ``folders``, their scenario files (count and a hash of the names,
-    sizes and modification times). Plain values only, stored in every checkpoint as ``data``.
+    sizes and modification times). ``listing``: those files' ``[folder name, file, size, mtime_ns]`` when
+    already known (a cache records them as they were when it was built), instead of reading ``folders``.
+    Plain values only, stored in every checkpoint as ``data``.
     """
     ids = sorted(f"{m.get('dataset', '')}/{m.get('city', '')}/{m.get('scenario_id', '')}:"
                  f"{m.get('track_id', '')}" for m in metas)
     fp: dict = {"samples": len(ids), "samples_sha": _sha("\n".join(ids)), "files": None, "files_sha": None}
-    listing = _file_listing([Path(f) for f in folders]) if folders else None
+    if listing is None:
+        listing = _file_listing([Path(f) for f in folders]) if folders else None
     if listing is not None:
         fp["files"], fp["files_sha"] = len(listing), _sha(json.dumps(listing))
     return fp

@@ -1,0 +1,261 @@
+"""``preprocess``: featurise ScenarioNet folders in parallel into a cache folder of shards (resumable).
+
+:func:`preprocess` lists every folder, cuts it into shards of ``shard_size`` scenario files (the shards and
+identities of :class:`pcm_lite.data.dataset.ScenarioDataset`'s cache), keeps every shard already on disk
+whose identity still matches (a killed run keeps its finished shards; a changed file or feature config
+rebuilds only the shards it touches), builds the others in ``workers`` processes (one shard per task, each
+worker writes its shard atomically with :func:`pcm_lite.data.shards.write_shard`), then writes the index
+(:mod:`pcm_lite.data.shards` describes the layout). Bad files are skipped and counted exactly as the
+in-memory dataset counts them, duplicates of a scenario id included (the first file wins).
+
+Every file the run writes is a pure function of the data, the config and the limits (no time stamps, no
+worker count): a run killed at any point and run again gives the same index and shards, byte for byte, as an
+uninterrupted one. One run at a time per cache folder (a lock file; one left by a dead process is taken
+over).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from pcm_lite.config import FeatureConfig
+from pcm_lite.data.dataset import _build_shard, _drop_duplicates, _folder_listing, _shard_identity
+from pcm_lite.data.limits import DEFAULT_LIMITS, ReadLimits
+from pcm_lite.data.scenarionet import resolve_databases
+from pcm_lite.data.shards import (
+    FORMAT,
+    INDEX_DTYPE,
+    CacheError,
+    check_shard,
+    motion_category,
+    write_shard,
+)
+from pcm_lite.utils import atomic_write_bytes, atomic_write_text
+
+#: Scenario files per shard. Small enough that a worker holds one shard comfortably at the paper's sizes
+#: (100 files x ~5 samples x ~420 KB, about 200 MB, twice while stacking), large enough that a cache of
+#: WOMD's ~500k scenes stays at ~5k shards.
+DEFAULT_SHARD_SIZE = 100
+LOCK_FILE = ".pcm-lite-preprocess.lock"
+
+
+class CacheLockedError(RuntimeError):
+    """Another live ``preprocess`` is writing the same cache folder."""
+
+    hint = "wait for it to finish, stop it, or give another --out folder"
+
+
+def _shard_name(folder: Path, index: int) -> str:
+    """``<folder name>-<hash of its path>-<index>``: the same folder always gives the same names."""
+    slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", folder.name)[:40] or "root"
+    return f"{slug}-{hashlib.sha256(str(folder).encode()).hexdigest()[:8]}-{index:05d}"
+
+
+def plan(folders, cfg: FeatureConfig, limits: ReadLimits, shard_size: int) -> list[dict]:
+    """One entry per shard, in dataset order: ``name``, ``folder``, ``files`` (listing rows), ``mapping``
+    (of those files), ``identity`` (the in-memory cache's identity text)."""
+    out = []
+    for folder in folders:
+        files, mapping = _folder_listing(folder, limits)
+        for j in range(0, max(len(files), 1), shard_size):
+            chunk = files[j : j + shard_size]
+            sub = {n: mapping[n] for n, *_ in chunk if isinstance(mapping, dict) and n in mapping}
+            out.append({"name": _shard_name(folder, j // shard_size), "folder": folder, "files": chunk,
+                        "mapping": sub, "identity": _shard_identity(folder, chunk, cfg, limits)})
+    return out
+
+
+def _build_task(task: tuple) -> dict:
+    """Worker: featurise one shard's files and write the shard; return its name, sample and file counts."""
+    entry, shards_dir, cfg, limits = task
+    shard = _build_shard(entry["files"], entry["mapping"], entry["folder"], cfg, limits)
+    metas = shard["meta"]
+    first: dict[tuple, dict] = {}
+    for m in metas:
+        first.setdefault((m.get("source"), m.get("scenario_id")), m)
+    rows = []
+    for file, sid in shard["scenarios"]:
+        m = first.get((file, sid), {})
+        rows.append({"file": file, "scenario_id": sid, "dataset": m.get("dataset", ""),
+                     "city": m.get("city", "")})
+    row_of = {(r["file"], r["scenario_id"]): k for k, r in enumerate(rows)}
+    scenario = np.array([row_of[(m.get("source"), m.get("scenario_id"))] for m in metas], dtype=np.int32)
+    category = motion_category(shard["arrays"]["target"], shard["arrays"]["target_mask"])  # (n,)
+    info = {"identity": entry["identity"], "skipped": dict(sorted(shard["skipped"].items())),
+            "skipped_files": shard["skipped_files"], "scenarios": rows}
+    write_shard(shards_dir, entry["name"], shard["arrays"], metas,
+                {"category": category, "scenario": scenario}, info)
+    return {"name": entry["name"], "n": len(metas), "files": len(entry["files"])}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the lock
+
+
+@contextlib.contextmanager
+def _locked(out: Path):
+    """Hold ``out/LOCK_FILE`` (``pid``); take over one left by a dead process on this machine."""
+    path = out / LOCK_FILE
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().split()[0])
+                os.kill(pid, 0)
+            except (ValueError, IndexError, ProcessLookupError, FileNotFoundError):
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()  # its holder is gone (kill -9, a crash)
+                continue
+            except PermissionError:
+                pass  # alive, someone else's
+            raise CacheLockedError(f"{out}: another pcm-lite preprocess (pid {pid}) is writing this cache") \
+                from None
+        os.write(fd, f"{os.getpid()}\n".encode())
+        os.close(fd)
+        break
+    else:
+        raise CacheLockedError(f"{path}: cannot take the lock")
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the run
+
+
+def _pool(workers: int):
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"  # spawn re-imports __main__
+    return mp.get_context(method).Pool(workers)
+
+
+def preprocess(folders, out: str | os.PathLike, cfg: FeatureConfig | None = None, *, workers: int = 1,
+               shard_size: int = DEFAULT_SHARD_SIZE, limits: ReadLimits | None = None,
+               progress: bool = True) -> dict:
+    """Featurise ``folders`` (ScenarioNet databases) into the cache folder ``out``; return a summary.
+
+    ``workers``: processes that featurise shards at once. ``shard_size``: scenario files per shard.
+    Returns ``{"out", "shards", "built", "reused", "samples", "scenarios", "skipped", "index"}``; the cache
+    then opens with :class:`pcm_lite.data.shards.ShardDataset` (or any command's ``--data``).
+    """
+    from tqdm import tqdm
+
+    cfg = cfg if cfg is not None else FeatureConfig()
+    limits = limits if limits is not None else DEFAULT_LIMITS
+    if isinstance(folders, (str, os.PathLike)):
+        folders = [folders]
+    # the databases each folder stands for, as ScenarioDataset resolves them (a parent of several, ...)
+    folders = [db.resolve() for db in resolve_databases([Path(f).expanduser() for f in folders])]
+    if not folders:
+        raise ValueError("preprocess: no folder given")
+    if int(workers) < 1 or int(shard_size) < 1:
+        raise ValueError(f"preprocess: workers and shard_size must be >= 1, got {workers}, {shard_size}")
+    out = Path(out).expanduser().resolve()
+    if any(out == f or f in out.parents for f in folders):
+        raise ValueError(f"preprocess: the cache folder {out} must not lie inside a source folder")
+    out.mkdir(parents=True, exist_ok=True)
+    shards_dir = out / "shards"
+    shards_dir.mkdir(exist_ok=True)
+    with _locked(out):
+        for p in shards_dir.glob(".*.tmp"):  # left by a killed run
+            shutil.rmtree(p, ignore_errors=True)
+        entries = plan(folders, cfg, limits, int(shard_size))
+        todo = []
+        for e in entries:
+            path = shards_dir / e["name"]
+            try:
+                ok = path.is_dir() and check_shard(path, cfg)["identity"] == e["identity"]
+            except CacheError:
+                ok = False
+            if not ok:
+                todo.append(e)
+        total = sum(len(e["files"]) for e in todo)
+        tasks = [(e, shards_dir, cfg, limits) for e in todo]
+        with tqdm(total=total, desc="preprocessing scenarios", unit="scn", disable=not progress) as bar:
+            if int(workers) > 1 and len(tasks) > 1:
+                with _pool(min(int(workers), len(tasks))) as pool:
+                    for done in pool.imap_unordered(_build_task, tasks, chunksize=1):
+                        bar.update(done["files"])
+            else:
+                for t in tasks:
+                    bar.update(_build_task(t)["files"])
+        index = _write_index(out, entries, cfg, limits, folders)
+        keep = {e["name"] for e in entries}
+        for p in shards_dir.iterdir():  # shards of folders or files no longer in the data
+            if p.name not in keep and not p.name.startswith("."):
+                shutil.rmtree(p, ignore_errors=True)
+    return {"out": str(out), "shards": len(entries), "built": len(todo), "reused": len(entries) - len(todo),
+            "samples": index["samples"], "scenarios": index["num_scenarios"],
+            "skipped": dict(index["skipped"]), "index": str(out / "index.json")}
+
+
+def _write_index(out: Path, entries: list[dict], cfg: FeatureConfig, limits: ReadLimits,
+                 folders: list[Path]) -> dict:
+    """Check every shard, drop duplicate scenario ids (first file wins), write the sample table and then
+    ``index.json``; return the index."""
+    seen: dict[str, str] = {}
+    parts, scenarios, shards, listing = [], [], [], []
+    skipped: Counter = Counter()
+    skipped_files: list[dict] = []
+    num_scenarios = 0
+    for k, e in enumerate(entries):
+        path = out / "shards" / e["name"]
+        info = check_shard(path, cfg)
+        if info["identity"] != e["identity"]:
+            raise CacheError(f"{path / 'info.json'}: identity: changed while preprocessing (another writer?)")
+        rows = info["scenarios"]
+        dups = _drop_duplicates({"scenarios": [[r["file"], r["scenario_id"]] for r in rows], "meta": [],
+                                 "arrays": {}}, seen)
+        gone = {d["file"] for d in dups}
+        new_row, kept = {}, 0
+        for r, row in enumerate(rows):
+            if row["file"] not in gone:
+                new_row[r] = len(scenarios) + kept
+                kept += 1
+        scenarios += [row for row in rows if row["file"] not in gone]
+        scen = np.load(path / "scenario.npy", allow_pickle=False)  # (n,) row of the shard's scenarios
+        cat = np.load(path / "category.npy", allow_pickle=False)  # (n,)
+        keep = np.array([int(r) in new_row for r in scen], dtype=bool)
+        t = np.zeros(int(keep.sum()), INDEX_DTYPE)
+        t["shard"], t["offset"] = k, np.nonzero(keep)[0]
+        t["scenario"] = [new_row[int(r)] for r in scen[keep]]
+        t["category"] = cat[keep]
+        parts.append(t)
+        skipped.update(info["skipped"])
+        skipped.update(d["reason"] for d in dups)
+        skipped_files += info["skipped_files"] + dups
+        num_scenarios += len(rows) - len(dups)
+        shards.append({"name": e["name"], "identity_sha": hashlib.sha256(e["identity"].encode()).hexdigest(),
+                       "n": int(info["n"]), "folder": str(e["folder"]), "files": len(e["files"])})
+        listing += [[e["folder"].name, str(name), size, mtime] for name, _, size, mtime in e["files"]]
+    table = np.concatenate(parts) if parts else np.zeros(0, INDEX_DTYPE)
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, table, allow_pickle=False)
+    sha = hashlib.sha256(buf.getvalue()).hexdigest()[:16]
+    samples_file = f"index-{sha}.npy"
+    atomic_write_bytes(out / samples_file, buf.getvalue())
+    index = {"format": FORMAT, "config": asdict(cfg), "limits": limits.to_dict(),
+             "folders": [str(f) for f in folders], "shards": shards, "samples": int(len(table)),
+             "samples_file": samples_file, "num_scenarios": num_scenarios, "scenarios": scenarios,
+             "skipped": dict(sorted(skipped.items())), "skipped_files": skipped_files, "listing": listing}
+    atomic_write_text(out / "index.json", json.dumps(index, sort_keys=True, default=str))
+    for p in out.glob("index-*.npy"):  # sample tables of earlier runs
+        if p.name != samples_file:
+            with contextlib.suppress(OSError):
+                p.unlink()
+    return index
