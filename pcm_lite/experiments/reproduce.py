@@ -25,13 +25,22 @@ import torch
 from pcm_lite import paths
 from pcm_lite.bench.latency import time_call
 from pcm_lite.config import get_config
+from pcm_lite.data.synthetic.domains import SOURCE
 from pcm_lite.data.testing import random_batch
 from pcm_lite.evaluation.evaluate import fmt, make_baseline
 from pcm_lite.experiments import figures as viz_results
 from pcm_lite.experiments.figures import qualitative_figure
-from pcm_lite.experiments.plans import ABLATION_ROWS, LEARNED, PHYSICS, Plan, prepare_data
+from pcm_lite.experiments.plans import ABLATION_ROWS, LEARNED, PHYSICS, Plan, prepare_data, prepare_datasets
 from pcm_lite.experiments.real import real_tables
 from pcm_lite.experiments.runs import RunRegistry, baseline_results, per_seed_results, sweep_rows, warm_cache
+from pcm_lite.experiments.shift import (
+    HEADING_BINS,
+    OVERLAP_COLUMNS,
+    SPEED_BINS,
+    overlap_rows,
+    shift_bite,
+    shift_rows,
+)
 from pcm_lite.experiments.tables import (
     METRIC_COLUMNS,
     TARGET_VS_CV,
@@ -78,10 +87,15 @@ def reproduce(
     walls: dict[str, float] = {}
 
     t = time.perf_counter()
-    data = prepare_data(plan, out_dir / "_data" if plan.name == "tiny" else None)
-    source = plan.source or next(iter(data))
+    workdir = out_dir / "_data" if plan.name == "tiny" else None
+    if plan.data == "folders":  # the user's own databases replace the generated datasets
+        data = prepare_data(plan, workdir)
+        source = plan.source or next(iter(data))
+    else:
+        data = prepare_datasets(plan, workdir, jobs=jobs)
+        source = SOURCE.name
     if source not in data:
-        raise ValueError(f"source city {source!r} has no data; cities: {sorted(data)}")
+        raise ValueError(f"source {source!r} has no data; datasets: {sorted(data)}")
     walls["data"] = time.perf_counter() - t
     counts = warm_cache(plan, data)  # featurise once in this process (workers then read the cache)
     walls["features"] = time.perf_counter() - t - walls["data"]
@@ -134,40 +148,56 @@ def reproduce(
         )
     )
     tabs = zero_shot_tables(results, source)
+    targets = [c for c in data if c != source]
+    headline_target = "all" if "all" in targets else None
     written["zero_shot"] = write_table(
         tabs["main"],
         [("method", "Method"), *METRIC_COLUMNS, ("seeds", "seeds")],
         out_dir,
         "zero_shot",
-        f"Zero-shot: trained on {source}, evaluated on the unseen cities ({', '.join(unseen)}) -- mean ± std "
-        f"over seeds {plan.seeds} of the unseen-city average",
+        f"Zero-shot: trained on {source}, mean over the unseen datasets ({', '.join(targets)}) -- mean ± std "
+        f"over seeds {plan.seeds}",
         quick_note,
     )
+    if headline_target:
+        rows = [{"method": name, **s["cities"][headline_target], "seeds": len(s["seeds"])}
+                for name, s in tabs["summary"].items()]
+        written["zero_shot_all"] = write_table(
+            rows, [("method", "Method"), *METRIC_COLUMNS, ("seeds", "seeds")], out_dir, "zero_shot_all",
+            f"Zero-shot on the target that shifts every factor ({headline_target}): trained on {source}, "
+            f"mean ± std over seeds {plan.seeds}",
+            quick_note,
+        )
     city_cols = [("method", "Method")] + [(c, f"{c}{' (in-domain)' if c == source else ''}") for c in data]
     written["zero_shot_cities"] = write_table(
         tabs["cities"],
         city_cols,
         out_dir,
         "zero_shot_cities",
-        f"minFDE6 per test city (trained on {source})",
+        f"minFDE6 per test set (trained on {source}): one target per factor",
         quick_note,
     )
-    written["domain_gap"] = write_table(
-        tabs["gap"],
-        [
-            ("method", "Method"),
-            ("in_domain", f"minFDE6 in-domain ({source})"),
-            ("unseen", "minFDE6 unseen (mean)"),
-            ("gap", "unseen / in-domain - 1"),
-        ],
-        out_dir,
-        "domain_gap",
-        "Domain gap: in-domain vs unseen minFDE6",
-        quick_note,
+    shift = shift_rows(results, source, targets)
+    bite = shift_bite(shift, headline_target) if headline_target else float("nan")
+    written["shift"] = write_table(
+        shift, [("method", "Method"), *[(c, c) for c in targets]], out_dir, "shift",
+        f"Does the shift bite? minFDE6 on each target / in-domain minFDE6 ({source}), mean ± std over seeds",
+        (f"Wayformer-lite's ratio on '{headline_target}' is {fmt(bite, 2)} x constant velocity's: a purely "
+         "data-driven model loses this much more from source to target than a model that learns nothing."
+         if headline_target else ""),
     )
-    headline = headline_numbers(tabs["summary"])
-
-
+    tests = {c: d["test"] for c, d in data.items()}
+    overlap, hists = overlap_rows(tests, source, plan.base_config().features)
+    written["overlap"] = write_table(
+        overlap, OVERLAP_COLUMNS, out_dir, "overlap",
+        f"Are the targets' manoeuvres covered by the source's? Test futures against {source}'s "
+        "(overlap = sum over bins of min(share, source share); 1 = the same distribution)",
+    )
+    viz_results.plot_overlap(hists, source, {"heading": HEADING_BINS, "speed": SPEED_BINS},
+                             fig_dir / "overlap.png")
+    headline = headline_numbers(tabs["summary"], target=headline_target)
+    headline["shift_bite"] = bite
+    headline["heading_overlap_min"] = min((r["heading_overlap"] for r in overlap), default=float("nan"))
     viz_results.plot_city_bars(tabs["summary"], source, fig_dir / "zero_shot_cities.png", cities=list(data))
     viz_results.plot_loss_curves(
         {name: reg.get(keys[min(keys)])["history"] for name, keys in zs_keys.items()},
@@ -189,7 +219,7 @@ def reproduce(
             ],
             out_dir,
             "ablation",
-            f"Ablation (Table III): trained on {source}, unseen-city mean over seeds {plan.ablation_seeds}",
+            f"Ablation (Table III): trained on {source}, unseen-set mean over seeds {plan.ablation_seeds}",
             quick_note,
         )
         viz_results.plot_ablation(rows, fig_dir / "ablation.png")
@@ -206,11 +236,16 @@ def reproduce(
             [(param, label), *METRIC_COLUMNS],
             out_dir,
             stem,
-            f"{title}: unseen-city mean, seeds {plan.sweep_seeds}",
+            f"{title}: unseen-set mean, seeds {plan.sweep_seeds}",
             quick_note,
         )
         viz_results.plot_sweep(rows, param, fig_dir / f"{stem}.png", noise=seed_noise(tabs["summary"]))
     walls["tables"] = time.perf_counter() - t - walls["baselines"]
+
+    if plan.extrapolation_seeds and plan.data != "folders" and "extrapolation" not in skip:
+        t = time.perf_counter()
+        written.update(extrapolation_tables(plan, out_dir, jobs, progress, quick_note))
+        walls["extrapolation"] = time.perf_counter() - t
 
     if real:  # real folders as unseen domains of every zero-shot model and baseline
         t = time.perf_counter()
@@ -257,6 +292,38 @@ def reproduce(
         "source": source,
         "runs": len(reg.specs),
         "tables": tabs,
+    }
+
+
+def extrapolation_tables(plan: Plan, out_dir: Path, jobs: int = 1, progress: bool = True,
+                         note: str = "") -> dict[str, dict]:
+    """The secondary stress test: PCM-lite and Wayformer-lite trained on one city (``plan.source``, default
+    ``gridtown``) and tested on the other cities, over ``plan.extrapolation_seeds``. It asks for curves and
+    turns the source never shows (extrapolation), not for a dataset shift. Returns :func:`write_table`'s
+    dicts.
+    """
+    data = prepare_data(plan, out_dir / "_data" if plan.name == "tiny" else None)
+    source = plan.source or next(iter(data))
+    warm_cache(plan, data)
+    reg = RunRegistry(plan, data, source, out_dir, jobs=jobs, progress=progress)
+    keys = {name: {s: reg.request(v, s) for s in plan.extrapolation_seeds} for name, v in LEARNED.items()}
+    reg.run_all()
+    results = {name: per_seed_results(reg, k) for name, k in keys.items()}
+    results.update(baseline_results(plan, data, plan.extrapolation_seeds))
+    tabs = zero_shot_tables(results, source)
+    unseen = [c for c in data if c != source]
+    cols = [("method", "Method")] + [(c, f"{c}{' (in-domain)' if c == source else ''}") for c in data]
+    return {
+        "extrapolation": write_table(
+            tabs["main"], [("method", "Method"), *METRIC_COLUMNS, ("seeds", "seeds")], out_dir,
+            "extrapolation",
+            f"Extrapolation stress test: trained on the city {source} alone, mean over the cities "
+            f"{', '.join(unseen)} (seeds {plan.extrapolation_seeds})", note,
+        ),
+        "extrapolation_cities": write_table(
+            tabs["cities"], cols, out_dir, "extrapolation_cities",
+            f"Extrapolation stress test: minFDE6 per city (trained on {source})", note,
+        ),
     }
 
 
@@ -354,7 +421,9 @@ def closing_note(plan: Plan, headline: dict, walls: dict, n_runs: int, summary_p
     its numbers compare nothing. Only the full plan's numbers are checked against the targets.
     """
     h = headline
-    nums = (f"PCM-lite's unseen-city minFDE6 is {fmt(h['pcm_minFDE6'])} m, "
+    where = h.get("target", "unseen mean")
+    where = "unseen-set mean" if where == "unseen mean" else f"'{where}' target"
+    nums = (f"On the {where}, PCM-lite's minFDE6 is {fmt(h['pcm_minFDE6'])} m, "
             f"{_below(h['margin_vs_wayformer'])} Wayformer-lite ({fmt(h['wayformer_minFDE6'])} m) and "
             f"{_below(h['margin_vs_cv'])} constant velocity ({fmt(h['cv_minFDE6'])} m)")
     wall = f"{walls.get('total', float('nan')):.0f} s"
@@ -362,7 +431,7 @@ def closing_note(plan: Plan, headline: dict, walls: dict, n_runs: int, summary_p
         wf = "reached" if h["reaches_wayformer_target"] else "not reached"
         cv = "reached" if h["reaches_cv_target"] else "not reached"
         text = (f"Full reproduction ({len(plan.seeds)} seeds, {n_runs} training runs, {wall}): {nums}. "
-                f"Targets: at least {100 * TARGET_VS_WAYFORMER:.0f} % below Wayformer-lite ({wf}) and "
+                f"Goals: at least {100 * TARGET_VS_WAYFORMER:.0f} % below Wayformer-lite ({wf}) and "
                 f"{100 * TARGET_VS_CV:.0f} % below constant velocity ({cv}).")
     else:
         seeds = f"{len(plan.seeds)} seed{'s' if len(plan.seeds) != 1 else ''}"
@@ -433,7 +502,7 @@ def write_summary(
     lines += [
         f"- command: `{cmd}`",
         f"- plan: {plan.label()}",
-        f"- source city: **{source}**; unseen cities: {', '.join(c for c in data if c != source)}",
+        f"- source: **{source}**; unseen test sets: {', '.join(c for c in data if c != source)}",
         f"- distinct training runs: {len(reg.specs)} "
         f"(reused from an earlier run: {sum(1 for r in reg.records.values() if r.get('reused'))})",
         f"- machine: {machine['platform']}, {machine['cpu_cores']} CPU cores, python {machine['python']}, "
