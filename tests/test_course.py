@@ -239,14 +239,59 @@ def test_build_student_on_repo_notebooks(tmp_path):
 
 
 def test_nbgrader_metadata(tmp_path):
-    nb = course.nbgrader_notebook(new_notebook(good_cells()))
+    cells = good_cells()
+    cells[6] = code('# points: 2\nassert double(N) == 6, "double(3) should be 6"', tags=["check"])
+    nb = course.nbgrader_notebook(new_notebook(cells))
     nb = course.load(save(nb, tmp_path / "source.ipynb"))  # what `pcm-lite course nbgrader` writes
     meta = [c.metadata.get("nbgrader") for c in nb.cells]
     sol = [m for m in meta if m and m["solution"]]
     chk = [m for m in meta if m and m["grade"]]
-    assert len(sol) == 2 and len(chk) == 2 and all(m["points"] == 1 and m["locked"] for m in chk)
-    assert len({m["grade_id"] for m in meta if m}) == 4, "grade ids must be unique"
+    assert len(sol) == 2 and len(chk) == 2 and all(m["locked"] for m in chk)
+    assert [m["points"] for m in chk] == [2.0, 1.0]
+    assert [m["grade_id"] for m in meta if m] == ["double", "test-double", "total", "test-total"]
     assert not any("Instructor only" in c.source for c in nb.cells)
+
+
+def test_exercise_names_and_leaks():
+    nb = new_notebook(good_cells())
+    names = [course.exercise_name(nb.cells[i].source) for i, _ in course.exercise_pairs(nb)]
+    assert names == ["double", "total"], names
+    assert course.leak_problems(nb) == []
+    nb.cells.insert(3, code("print(N + 1)\nreturn_value = 2 * x  # shown before the exercise"))
+    nb.cells[6].source = (
+        "def double(x):\n    ### BEGIN SOLUTION\n    return_value = 2 * x\n    return return_value\n"
+        "    ### END SOLUTION"
+    )
+    assert any("already stands in cell 3" in p for p in course.leak_problems(nb))
+
+
+def test_forbid_and_check_module():
+    import torch
+
+    from pcm_lite.model import disentangle
+    from pcm_lite.utils import PackageCallError, check_module, forbid
+
+    z = torch.randn(2, 3, 8)
+    intervene = disentangle.intervene  # a stored reference is switched off too
+    with forbid(disentangle.intervene), pytest.raises(PackageCallError, match="disentangle.intervene"):
+        intervene(z, 0.5)
+    assert intervene(z, 1.0) is not None, "restored after the block"
+    ref = torch.nn.Linear(4, 3)
+
+    class Mine(torch.nn.Linear):
+        def forward(self, x):
+            return x @ self.weight.T + self.bias
+
+    class Wrong(torch.nn.Linear):
+        def forward(self, x):
+            return x @ self.weight.T
+
+    x = torch.randn(5, 4)
+    check_module("linear", Mine(4, 3), ref, x)
+    with pytest.raises(AssertionError, match="output of your module"):
+        check_module("linear", Wrong(4, 3), ref, x)
+    with pytest.raises(AssertionError, match="missing"):
+        check_module("linear", torch.nn.Linear(4, 3, bias=False), ref, x)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -568,14 +613,54 @@ def test_course_map_names_importable_modules(module):
 def test_grade_scores_check_cells(tmp_path, capsys):
     src = write(tmp_path, good_cells())
     (st,) = course.build_student(tmp_path / "student", [src])
-    rows = course.grade(st)
+    rows = course.grade(st, source=src)
     assert [r["passed"] for r in rows] == [False, False], rows
     assert rows[0]["error"].startswith("NotImplementedError") and rows[1]["error"].startswith("NameError")
     nb = course.load(st)  # a student solves exercise 2 only
     nb.cells[7].source = "total = N + 1\nprint(total)"
     save(nb, st)
-    rc, out = cli(capsys, "course", "grade", str(st))
-    assert rc == 0 and "1/2 checks passed" in out, out
+    rc, out = cli(capsys, "course", "grade", str(st), "--source", str(src), "--csv", str(tmp_path / "g.csv"))
+    assert rc == 0 and "1/2 points, 1/2 checks" in out, out
+    lines = (tmp_path / "g.csv").read_text().splitlines()
+    assert lines[0].startswith("submission,score,max_score,"), lines
+    assert lines[1].split(",")[1:3] == ["1.0", "2.0"], lines
+
+
+@pytest.mark.notebooks
+def test_grade_restores_the_instructors_checks_with_points_and_hidden_tests(tmp_path):
+    """A submission that rewrites (or deletes) its checks scores what the instructor's checks give it."""
+    cells = good_cells()
+    cells[6] = code(
+        '# points: 3\nassert double(N) == 6, "double(3) should be 6"\n### BEGIN HIDDEN TESTS\n'
+        'assert double(-2) == -4, "double(-2) is -4"\n### END HIDDEN TESTS',
+        tags=["check"],
+    )
+    src = write(tmp_path, cells)
+    (st,) = course.build_student(tmp_path / "student", [src])
+    handed = course.load(st)
+    assert not any("double(-2)" in c.source for c in handed.cells), "a hidden test is shown"
+    nb = course.load(st)  # solves exercise 1 wrongly (passes the visible test only) and guts the checks
+    nb.cells[5].source = "def double(x):\n    return 6 if x == 3 else 0"
+    honest = tmp_path / "honest.ipynb"
+    save(nb, honest)
+    for c in nb.cells:
+        if "check" in course.tags_of(c):
+            c.source = 'print("OK")'
+    cheat = tmp_path / "cheat.ipynb"
+    nbformat.write(nb, str(cheat))  # the learner's ids are kept as JupyterLab keeps them
+    by_own = course.grade(cheat)
+    assert sum(r["points"] for r in by_own) == 2, "its own rewritten checks pass"
+    restored = course.grade(cheat, source=src)
+    want = course.grade(honest, source=src)
+    assert [(r["id"], r["points"], r["max_points"]) for r in restored] == [
+        (r["id"], r["points"], r["max_points"]) for r in want
+    ]
+    assert [r["max_points"] for r in restored] == [3.0, 1.0] and sum(r["points"] for r in restored) == 0
+    assert "double(-2)" in restored[0]["error"] or "AssertionError" in restored[0]["error"], restored
+    del nb.cells[6]  # a deleted check scores 0
+    nbformat.write(nb, str(cheat))
+    rows = course.grade(cheat, source=src)
+    assert any(r["error"] == "check cell missing from the submission" for r in rows), rows
 
 
 def test_readme_and_notebook_00_show_the_current_course_map():
