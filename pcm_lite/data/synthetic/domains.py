@@ -93,7 +93,7 @@ SOURCE = DatasetStyle(
 )
 _MAP = dict(lane_step=5.0, drop_types=("DRIVEWAY", "LANE_BIKE_LANE", "CROSSWALK"), generic_lines=True,
             map_shift=0.5, map_turn_deg=0.5)
-_RECORDING = dict(keyframe_hz=2.0, track_noise=0.1, sensor_range=50.0)
+_RECORDING = dict(keyframe_hz=2.0, track_noise=0.1, sensor_range=70.0)
 _CULTURE = dict(speed_factor=1.2, headway_factor=0.7, accel_factor=1.4, turn_factor=1.3)
 _SPURIOUS = dict(marking="random")
 
@@ -105,7 +105,7 @@ DATASETS: dict[str, DatasetStyle] = {
         DatasetStyle("map", "map conventions: 5 m lane points, no driveways / bike lanes / crosswalks, "
                      "generic line types, ~0.5 m registration noise", "map", **_MAP),
         DatasetStyle("recording", "recording: 2 Hz key frames interpolated to 10 Hz, 0.1 m tracking noise, "
-                     "50 m sensor range", "recording", **_RECORDING),
+                     "70 m sensor range", "recording", **_RECORDING),
         DatasetStyle("culture", "driving culture: desired speeds x1.2, time gaps x0.7, accelerations x1.4, "
                      "lateral acceleration x1.3", "culture", **_CULTURE),
         DatasetStyle("spurious", "the marking on random junction approaches, unrelated to stopping",
