@@ -23,6 +23,7 @@ dependencies:
   - nbval>=0.10
   - nbclient>=0.7
   - ruff>=0.4
+  - nbgrader>=0.9,<0.10
   - pip:
       - torchdiffeq>=0.2.3
       - -e ".[dev]"

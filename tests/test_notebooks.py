@@ -1,7 +1,7 @@
 """Every course notebook (``notebooks/NN_*.ipynb`` + its jupytext ``NN_*.py``, picked up as they are added):
 the pair in sync, hygiene, manifest, and -- marked ``notebooks`` -- execution: nbval on the instructor and the
-student versions, the stub/solution proof of every check cell, and notebook 10 on the real ScenarioNet data
-when it is present.
+student versions and notebook 10 on the real ScenarioNet data when it is present. The proof of every exercise
+(stub fails, solution passes, package shortcut fails) is in ``tests/test_exercises.py``.
 
 Deselect the executions with ``-m "not notebooks"``; CI (``.ci/run`` -> ``python -m pytest``) runs them all.
 """
@@ -114,13 +114,6 @@ def test_nbval_lax_student_version(tmp_path_factory):
         f"{cmd} failed. A cell after an exercise must not use names that only the solution "
         f"defines (students run it unsolved):\n{log}"
     )
-
-
-@pytest.mark.notebooks
-@pytest.mark.parametrize("nb", NOTEBOOKS, ids=IDS)
-def test_checks_fail_on_stub_and_pass_with_solution(nb):
-    report = course.verify_exercises(nb)
-    assert report.ok, report.summary()
 
 
 @pytest.mark.notebooks

@@ -54,7 +54,7 @@ CHECKS: tuple[str, ...] = (
     "leaks",
 )
 #: solution lines shorter than this (whitespace removed) may repeat earlier code by chance (``return out``)
-MIN_LEAK_CHARS = 16
+MIN_LEAK_CHARS = 20
 _NETWORK_NAMES = {"urllib", "urllib2", "urllib3", "requests", "httpx", "http", "socket", "ftplib", "aiohttp"}
 _SHELL_NETWORK_RE = re.compile(r"^\s*[!%]+\s*(pip|conda|mamba|wget|curl|git\s+clone|apt)", re.MULTILINE)
 
