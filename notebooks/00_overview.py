@@ -53,7 +53,8 @@ from pcm_lite import paths
 from pcm_lite.course import environment_report
 from pcm_lite.data import scenarionet
 from pcm_lite.data.scenario import MapFeature, Scenario, Track
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.evaluation.metrics import compute_metrics
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (toy scene jitter, the intervention demo)
@@ -393,13 +394,14 @@ def displacement_errors(pred, gt):
 
 # %% tags=["check"]
 gt_line = np.stack([np.arange(1.0, 7.0), np.zeros(6)], axis=-1)  # (6, 2): 1 m per step along x
-ade, fde = displacement_errors(gt_line, gt_line)
-assert abs(ade) < 1e-9 and abs(fde) < 1e-9, f"a perfect prediction has ADE = FDE = 0, got {ade}, {fde}"
-ade, fde = displacement_errors(gt_line + np.array([3.0, 4.0]), gt_line)
-assert abs(ade - 5.0) < 1e-9, f"every point is off by (3, 4) m, so ADE = 5 m; got {ade} (Euclidean distance?)"
-ade, fde = displacement_errors(0.5 * gt_line, gt_line)  # lagging behind: off by 0.5, 1.0, ..., 3.0 m
-assert abs(fde - 3.0) < 1e-9, f"FDE is the distance at the LAST step (3 m here), got {fde}"
-assert abs(ade - 1.75) < 1e-9, f"ADE is the MEAN over steps of the distances (1.75 m here), got {ade}"
+with forbid(compute_metrics):  # the package's metrics are switched off while yours run
+    ade, fde = displacement_errors(gt_line, gt_line)
+    assert abs(ade) < 1e-9 and abs(fde) < 1e-9, f"a perfect prediction has ADE = FDE = 0, got {ade}, {fde}"
+    ade, fde = displacement_errors(gt_line + np.array([3.0, 4.0]), gt_line)
+    assert abs(ade - 5.0) < 1e-9, f"every point is off by (3, 4) m, so ADE = 5 m; got {ade} (Euclidean distance?)"
+    ade, fde = displacement_errors(0.5 * gt_line, gt_line)  # lagging behind: off by 0.5, 1.0, ..., 3.0 m
+    assert abs(fde - 3.0) < 1e-9, f"FDE is the distance at the LAST step (3 m here), got {fde}"
+    assert abs(ade - 1.75) < 1e-9, f"ADE is the MEAN over steps of the distances (1.75 m here), got {ade}"
 print("displacement_errors OK")
 
 # %% [markdown]

@@ -64,7 +64,7 @@ from pcm_lite import paths
 from pcm_lite.config import FeatureConfig
 from pcm_lite.data import dataset, features, scenarionet, synthetic, viz
 from pcm_lite.data.batch import AGENT_FEATURES, MAP_FEATURES, MAP_TYPES
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (nothing here is random except the fallback data generator)
@@ -719,11 +719,13 @@ def to_agent_frame(points, origin, theta):
 # %% tags=["check"]
 m0 = sample["agents_mask"][0]
 hist_world = sc0.tracks[tid].position[anchor - 20: anchor + 1]  # (21, 2) the target's history in the world
-got = to_agent_frame(hist_world, sample["meta"]["origin"], sample["meta"]["theta"])
+with forbid(features.to_world, features.featurize):  # yours must not call the package's
+    got = to_agent_frame(hist_world, sample["meta"]["origin"], sample["meta"]["theta"])
+    mine = to_agent_frame(np.array([[3.0, -4.0], [100.0, 20.0]]), [1.0, 2.0], 0.7)
 assert np.shape(got) == (21, 2), f"to_agent_frame should return (N, 2), got {np.shape(got)}"
 check_close("your history vs sample['agents'][0, :, :2]", got[m0], sample["agents"][0, m0, :2], atol=1e-3)
 pts = np.array([[3.0, -4.0], [100.0, 20.0]])
-back = features.to_world(to_agent_frame(pts, [1.0, 2.0], 0.7), {"origin": [1.0, 2.0], "theta": 0.7})
+back = features.to_world(mine, {"origin": [1.0, 2.0], "theta": 0.7})
 check_close("to_world undoes it", back, pts)
 ahead = to_agent_frame([[0.0, 5.0]], [0.0, 0.0], np.pi / 2)  # heading north, a point 5 m north
 check_close("a point straight ahead lands on +x", ahead, [[5.0, 0.0]], atol=1e-9)
@@ -751,7 +753,8 @@ def resample_polyline(points, L):
 l_shape = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 1.0], [10.0, 5.0]])  # 10 m east, then 5 m north
 for pts, L in ((l_shape, 7), (curvy.points, 10), (sc0.map_features[lane_id].points, 20)):
     want = features.resample_polylines([pts], max_length=np.inf, num_points=L)[0][0]
-    got = resample_polyline(pts, L)
+    with forbid(features.resample_polylines):  # yours must not call the package's
+        got = resample_polyline(pts, L)
     assert np.shape(got) == (L, 2), f"resample_polyline should return ({L}, 2), got {np.shape(got)}"
     check_close(f"resampled polyline of {len(pts)} points to L = {L}", got, want, atol=1e-6)
 print("resample_polyline OK")

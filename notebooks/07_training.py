@@ -63,8 +63,8 @@ from pcm_lite.experiments.plans import course_data
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.model.losses import pcm_loss
 from pcm_lite.model.pcm import build_model, count_parameters
-from pcm_lite.training.loop import epoch_batches, sample_meta, split_by_scenario, train
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.training.loop import epoch_batches, sample_meta, split_by_scenario, train, train_step
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (weights, intervention noise, data order)
@@ -259,12 +259,10 @@ total_steps = cfg.train.epochs * math.ceil(len(train_idx) / cfg.train.batch_size
 scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.train.lr, total_steps=total_steps)
 before = copy.deepcopy(model.state_dict())
 
-optimizer.zero_grad(set_to_none=True)
-loss.backward()
-grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-lr_used = scheduler.get_last_lr()[0]
-optimizer.step()
-scheduler.step()
+torch.manual_seed(SEED)  # the same intervention noise as above: the package's step (you write one in exercise 1)
+step = train_step(model, batch, optimizer, scheduler, lambda o, b: pcm_loss(o, b, cfg.model.lambda_do),
+                  cfg.train.grad_clip)
+grad_norm, lr_used = step["grad_norm"], step["lr"]
 
 moved = max(float((model.state_dict()[k] - v).abs().max()) for k, v in before.items())
 torch.manual_seed(SEED)  # same noise, same batch: the loss after the step
@@ -537,7 +535,8 @@ mine, ref = copy.deepcopy(m0), copy.deepcopy(m0)
 opt_mine, sch_mine = fresh(mine)
 opt_ref, sch_ref = fresh(ref)
 torch.manual_seed(1)
-got = training_step(mine, fixed, opt_mine, sch_mine, lambda_do=1.0, grad_clip=5.0)
+with forbid(train_step):  # yours must not call the package's step
+    got = training_step(mine, fixed, opt_mine, sch_mine, lambda_do=1.0, grad_clip=5.0)
 assert isinstance(got, dict) and {"loss", "grad_norm", "lr"} <= set(got), (
     f"return a dict with 'loss', 'grad_norm' and 'lr', got {got!r}")
 torch.manual_seed(1)  # the reference step, with the same intervention noise
@@ -555,7 +554,8 @@ check_close("lr (the rate this step used)", got["lr"], 1e-3)
 for (name, p), q in zip(mine.named_parameters(), ref.parameters()):
     check_close(f"{name} after the step (clip before optimizer.step?)", p, q, rtol=1e-4, atol=1e-6)
 assert sch_mine.last_epoch == 1, "call scheduler.step() once per training step, after optimizer.step()"
-losses = [training_step(mine, fixed, opt_mine, sch_mine, 1.0, 5.0)["loss"] for _ in range(5)]
+with forbid(train_step):
+    losses = [training_step(mine, fixed, opt_mine, sch_mine, 1.0, 5.0)["loss"] for _ in range(5)]
 assert losses[-1] < got["loss"], f"the loss should fall on a fixed batch: {[got['loss'], *losses]}"
 print("training_step OK; loss on the fixed batch:", [round(x, 1) for x in [got["loss"], *losses]])
 
@@ -592,7 +592,8 @@ def onecycle_lr(step, total_steps, max_lr):
 # %% tags=["check"]
 for n, peak in ((15, 1e-3), (1000, 2e-4)):
     want = schedule(n, peak)  # torch's OneCycleLR, from Section 3
-    got = np.array([onecycle_lr(s, n, peak) for s in range(n)])
+    with forbid(schedule):  # the formula, not the torch scheduler of section 3
+        got = np.array([onecycle_lr(s, n, peak) for s in range(n)])
     check_close(f"onecycle_lr over a {n}-step run (is s1 = 0.3 N - 1?)", got, want, rtol=1e-6, atol=1e-12)
 assert abs(onecycle_lr(0, 100, 1e-3) - 4e-5) < 1e-12, "step 0 starts at max_lr / 25"
 print(f"onecycle_lr OK: peak {max(onecycle_lr(s, 1000, 2e-4) for s in range(1000)):.2e} at step "
