@@ -20,14 +20,16 @@
 # the same one the paper used to put nuScenes, nuPlan and Waymo side by side (Section IV-A). This notebook
 # shows how a real dataset is converted with ScenarioNet, which converter variants `pcm_lite` understands, and
 # then runs the whole pipeline of the course on **a folder you choose** (`DATA_DIR`): find the databases in it,
-# count what is there, canonicalise, featurise (with every skip counted), draw a scene, and evaluate the physics
-# baselines and a PCM model on it -- a zero-shot test, because no model here has seen your data.
+# count what is there, canonicalise, choose targets and windows as the benchmarks do, featurise (with every skip
+# counted), split the samples by how they move, and evaluate the physics baselines and a PCM checkpoint on it --
+# a zero-shot test, because no model here has seen your data. It ends with what to change for a full dataset.
 #
 # **Learning goals**
 # - convert Waymo / nuScenes / nuPlan with ScenarioNet's documented commands and merge databases;
 # - know the on-disk variants the reader handles (and what it skips and counts);
 # - point the pipeline at any folder of databases (papermill `-p DATA_DIR ...`) and read the skip report;
-# - evaluate CV / CTRV and a checkpoint (or a seconds-long classroom PCM) with the four metrics on that data.
+# - know how targets and windows are chosen in long real scenes, and why parked cars must not count;
+# - evaluate CV / CTRV and a checkpoint with the four metrics, split by motion, and estimate a full run's cost.
 #
 # **Prerequisites**: notebook 01 (format, features, `Batch`); notebook 08 for the metrics (minADE6, minFDE6,
 # miss rate, brier-minFDE) -- this notebook uses them from `pcm_lite` and recalls each in one line.
@@ -62,6 +64,7 @@ from pcm_lite.data import dataset, features, scenarionet, viz
 from pcm_lite.data.scenario import Scenario, Track
 from pcm_lite.evaluation.evaluate import evaluate, markdown_table
 from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS, aggregate, compute_metrics
+from pcm_lite.evaluation.motion import SPEED_CLASSES, motion_labels, motion_markdown
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.physics.baselines import CTRV, ConstantVelocity
 from pcm_lite.training.loop import train
@@ -74,7 +77,7 @@ THREADS: int = 2  # torch CPU threads: the course's laptop has 2 cores
 DATA_DIR: str = ""  # a ScenarioNet database or a folder of databases (empty: data/sample/<SAMPLE_CITY>/test)
 SAMPLE_CITY: str = "oldtown"  # the bundled city used when DATA_DIR is empty
 MAX_FILES: int = 100  # read at most this many scenario files per database (0 or FULL: all of them)
-CHECKPOINT: str = ""  # a pcm-lite checkpoint (best.pt) to evaluate (empty: train a tiny PCM for seconds)
+CHECKPOINT: str = ""  # a pcm-lite checkpoint (best.pt) to evaluate (empty: the shipped one, else a tiny PCM)
 TRAIN_CITY: str = "gridtown"  # bundled city the classroom PCM trains on when CHECKPOINT is empty
 TRAIN_STEPS: int = 20  # optimiser steps of that classroom run (batch 16)
 
@@ -142,11 +145,14 @@ def table(header, rows):
 #
 # ```bash
 # pcm-lite inspect /data/scenarionet/waymo --plot          # the counts below, and one scene drawn
-# pcm-lite evaluate --baseline cv /data/scenarionet/nuscenes
+# pcm-lite evaluate --baseline cv --data /data/scenarionet/nuscenes   # + the motion split
 # pcm-lite train --data /data/scenarionet/waymo ...        # see `pcm-lite train -h`
+# pcm-lite reproduce --real /data/scenarionet              # sim-to-real and real-to-real tables
 # ```
 #
-# or this notebook: `papermill notebooks/10_your_own_data.ipynb out.ipynb -p DATA_DIR /data/scenarionet`.
+# Every command takes the same folders: a database, a folder of `sd_*.pkl` without a summary, a merged
+# database, or a folder of databases (the converters' `<db>_0`, `<db>_1`, ...). Or this notebook:
+# `papermill notebooks/10_your_own_data.ipynb out.ipynb -p DATA_DIR /data/scenarionet`.
 
 # %% [markdown]
 # ## 2. The variants `pcm_lite` reads
@@ -165,8 +171,8 @@ def table(header, rows):
 # | object types | MetaDrive strings; nuScenes categories (`vehicle.car`, ...); Waymo int codes | VEHICLE / PEDESTRIAN / CYCLIST / OTHER |
 # | map types | `CROSS_WALK` (old), `polygon` areas, one-point `STOP_SIGN`, features without geometry | `CROSSWALK`; polygons closed; points kept; no geometry **skipped and counted** |
 # | top level | modern (`metadata`); legacy (no `metadata`, `ts` and `sdc_track_index` on top) | legacy adapted and counted |
-# | time | 91 steps, `current_time_index` 10 (Waymo motion); 198-200 steps, index 0 (Waymo 20 s); nuScenes 10 Hz interpolated, no index | anchor $t_H$ = the index if it leaves 20 past steps, else step 20; truncated windows without an index **skipped and counted** |
-# | targets | `tracks_to_predict` filled (Waymo motion); empty (20 s files) | the listed vehicles; when none are listed, every vehicle valid at $t_H$ with >= 10 future steps |
+# | time | 91 steps, `current_time_index` 10 (Waymo motion); 198-200 steps, index 0 (Waymo 20 s); nuScenes 10 Hz interpolated, no index | first anchor $t_H$ = the index if it leaves 20 past steps, else step 20; then, in long files without `tracks_to_predict`, a window every `FeatureConfig.anchor_stride` = 10 steps (1 s) while 6 s of future fit (12 per 20 s scene); truncated windows without an index **skipped and counted** |
+# | targets | `tracks_to_predict` filled (Waymo motion); empty (20 s files, full nuScenes scenes) | the listed vehicles; when none are listed, `FeatureConfig.target_rule = "benchmark"`: vehicles valid over the whole 6 s future that move >= 2 m (`min_target_motion`), as UniTraj selects; `"all"`: every vehicle valid at $t_H$ |
 
 # %% [markdown]
 # ## 3. The databases under `DATA_DIR`
@@ -177,7 +183,8 @@ def table(header, rows):
 # not searched further: a merged database lists its sub-databases itself, and counting them again would read
 # every scenario twice. A folder without one is still searched below (converters split a database over
 # `<db>_0`, `<db>_1`, ... sub-folders). Hidden folders (`.cache`, `.git`, ...) are skipped. The cell below shows
-# the package's `pcm_lite.data.scenarionet.find_databases`, which the next cells call on `DATA_DIR`:
+# the package's `pcm_lite.data.scenarionet.find_databases`; `scenarionet.resolve_databases` calls it for every
+# command (`inspect`, `train`, `evaluate`, `reproduce --real`), and so do the next cells on `DATA_DIR`:
 
 # %%
 show_source(scenarionet.find_databases)
@@ -203,9 +210,7 @@ def view_of(db, n):
     return view
 
 
-databases = scenarionet.find_databases(data_root)
-if not databases:
-    raise FileNotFoundError(f"no ScenarioNet database (dataset_summary.pkl or sd_*.pkl) under {data_root}")
+databases = scenarionet.resolve_databases(data_root)  # raises, naming the folder, when it holds none
 name_of = {db: (str(db.relative_to(data_root)) if db != data_root else db.name) for db in databases}
 rows = []
 for db in databases:
@@ -241,9 +246,10 @@ for db in databases:
 # ## 5. Canonicalisation: what was fixed, skipped or refused
 #
 # Every file goes through the restricted unpickler and `canonicalize`; a file that fails is named with its error
-# and counted, never dropped silently. Per scenario we also see the anchor step $t_H$ the features will use
-# (`features.choose_anchor`: `current_time_index` if it leaves 20 past steps, else 20) and how many targets it
-# yields:
+# and counted, never dropped silently. Per scenario we also see the first anchor step $t_H$ the features use
+# (`features.choose_anchor`: `current_time_index` if it leaves 20 past steps, else 20), how many windows it is
+# cut into (`features.anchor_steps`: one per second in a long file without `tracks_to_predict`) and how many
+# samples it yields over all its windows (`features.target_selection`):
 
 # %%
 cfg = get_config("lite")  # the features of every model in the course: 21 past steps, 60 future, A=16, P=64
@@ -256,10 +262,11 @@ for db in databases:
         targets, skipped = features.target_selection(sc, cfg.features)
         anchor = features.choose_anchor(sc, cfg.features)
         per_scenario.append((name_of[db], sc.id, sc.length, sc.current_time_index, anchor, len(sc.tracks),
-                             len(sc.tracks_to_predict), len(targets), dict(skipped) or "-"))
+                             len(sc.tracks_to_predict), len(targets), dict(skipped) or "-",
+                             len(features.anchor_steps(sc, cfg.features))))
 table(["database", "read", "failed", "missing", "fixes / skips in canonicalisation"], rows)
-table(["database", "scenario", "T", "current_time_index", "anchor t_H", "tracks", "tracks_to_predict",
-       "targets", "targets skipped"], [(r[0], r[1][:24], *r[2:]) for r in per_scenario[:12]])
+table(["database", "scenario", "T", "current_time_index", "first anchor t_H", "tracks", "tracks_to_predict",
+       "samples", "candidates skipped", "windows"], [(r[0], r[1][:24], *r[2:]) for r in per_scenario[:12]])
 if len(per_scenario) > 12:
     print(f"... {len(per_scenario) - 12} more scenarios")
 
@@ -302,18 +309,59 @@ assert len(groups) == len(ds) and set(groups) <= set(name_of.values()), "every s
 print(f"{len(ds)} samples from {ds.num_scenarios} scenarios in {len(databases)} database(s)")
 
 # %% [markdown]
+# ### 6b. Which targets, and how they move
+#
+# On full real scenes the choice of targets decides what a number means. Without `tracks_to_predict`, the old
+# rule -- every vehicle valid at one anchor -- makes mostly parked and queueing cars targets: constant velocity
+# predicts a parked car perfectly, and a learned model that sets it in motion looks bad. The benchmarks (UniTraj,
+# which the paper follows) take the listed agents, or moving vehicles valid over the window, and cut long
+# recordings into many windows. `pcm_lite` does the same by default (`FeatureConfig.target_rule = "benchmark"`,
+# `min_target_motion = 2.0` m, `anchor_stride = 10` steps). The cell below cuts the same files both ways and
+# splits every sample by how its ground-truth future moves (`pcm_lite.evaluation.motion`): **stationary** (ends
+# < 2 m from where it was), **slow** (< 5 m/s on average), **moving**; and, for those that moved,
+# **straight** or **turning** (>= 30 degrees of heading change). Every evaluation below reports this split.
+
+# %%
+old_rule = dataclasses.replace(cfg.features, target_rule="all", anchor_stride=0)  # one window, every vehicle
+ds_old = dataset.ScenarioDataset([views[db] for db in databases], old_rule, verbose=False)
+
+
+def motion_counts(d):
+    # Samples of a dataset per speed class and path class of their ground-truth future.
+    if len(d) == 0:
+        return Counter(), Counter()
+    speed, path = motion_labels(np.stack([d[i]["target"] for i in range(len(d))]),
+                                np.stack([d[i]["target_mask"] for i in range(len(d))]))
+    return Counter(speed), Counter(path)
+
+
+rows = []
+for label, d in (("every vehicle at one anchor (old rule)", ds_old), ("benchmark targets, 1 s windows", ds)):
+    sp, pa = motion_counts(d)
+    rows.append((label, len(d), d.num_scenarios, *(sp[c] for c in SPEED_CLASSES), pa["straight"],
+                 pa["turning"]))
+table(["targets", "samples", "scenarios", *SPEED_CLASSES, "straight", "turning"], rows)
+
+# %%
+sp_new, _ = motion_counts(ds)
+assert ds_old.num_scenarios == ds.num_scenarios, "both rules read the same scenarios"
+assert sum(sp_new.values()) == len(ds), "every sample has a speed class"
+if not any(r[6] for r in per_scenario):  # no file lists tracks_to_predict: the benchmark rule chose them all
+    assert sp_new["stationary"] == 0, "the benchmark rule takes no target that stays within 2 m"
+
+# %% [markdown]
 # ## 7. One scene
 #
 # The scenario with the most targets, drawn as in notebook 01 (SDC red, targets orange; solid: past, dashed:
 # future):
 
 # %%
-best = max(per_scenario, key=lambda r: r[7])
+best = max(per_scenario, key=lambda r: r[7])  # most samples
 db = next(d for d in databases if name_of[d] == best[0])
 scene = next(sc for sc in scenarionet.iter_scenarios(views[db], skip_missing=True) if sc.id == best[1])
 t_H = features.choose_anchor(scene, cfg.features)
 fig, ax = plt.subplots(figsize=(7.5, 7.5))
-targets = [t for t, _ in features.candidate_targets(scene, cfg.features)]
+targets = [t for t, a in features.candidate_targets(scene, cfg.features) if a == t_H]  # the first window
 viz.plot_scenario(scene, ax=ax, t=t_H, targets=targets, radius=70,
                   title=f"{name_of[db]}: {scene.id} at t_H = {t_H} ({t_H * scene.dt:.1f} s)")
 fig.savefig(FIG_DIR / "10_scene.png", dpi=90)
@@ -339,11 +387,12 @@ def metric_rows(name, res):
 
 COLUMNS = [("predictor", "predictor"), ("database", "database"),
            *[(k, METRIC_LABELS[k]) for k in METRICS], ("n", "samples")]
-results = {}
+results, eval_s = {}, {}  # evaluations and their wall times (s)
 for name, predictor in (("CV", ConstantVelocity()), ("CTRV", CTRV())):
     t0 = time.perf_counter()
     results[name] = evaluate(predictor, None, cfg, dataset=ds)
-    print(f"{name}: {results[name]['n']} samples in {time.perf_counter() - t0:.1f} s")
+    eval_s[name] = time.perf_counter() - t0
+    print(f"{name}: {results[name]['n']} samples in {eval_s[name]:.1f} s")
 display(Markdown(markdown_table([r for n, res in results.items() for r in metric_rows(n, res)], COLUMNS)))
 
 # %%
@@ -356,24 +405,28 @@ for name, res in results.items():
 # %% [markdown]
 # What you should see: on the bundled `oldtown` test split CV reaches minFDE6 of about 7.4 m with a miss rate
 # near 0.84 (narrow curvy streets, 6 s horizon), and CTRV does a little better (about 7.0 m): the turn rate it
-# holds helps on curvy streets. On the three real Waymo databases CI uses, CV gets about 3.7 m and CTRV is
-# worse (about 4.2 m): a turn rate held for 6 s overshoots when drivers straighten out. The per-database rows
-# show how different the databases are.
+# holds helps on curvy streets. On a few real Waymo and nuScenes scenes with benchmark targets (moving
+# vehicles only, a window every second) the errors are larger -- CV around 10 m minFDE6 on Waymo 20 s scenes,
+# about 4 m on nuScenes city traffic -- because the parked cars that CV predicts perfectly are no longer
+# averaged in (section 6b). The per-database rows show how different the databases are.
 
 # %% [markdown]
 # ## 9. A PCM model, zero-shot on your data
 #
 # With `CHECKPOINT` set (e.g. `runs/.../best.pt` from notebook 07 or `pcm-lite train`), that model is loaded
-# (`weights_only=True`) with the config stored inside it and evaluated. Otherwise a **tiny PCM is trained for a
-# few seconds** on the bundled `TRAIN_CITY` training split -- a classroom run that shows the pipeline end to
-# end, *not* a trained model. Either way the model has never seen `DATA_DIR`.
+# (`weights_only=True`) with the config stored inside it and evaluated; left empty, the checkpoint shipped with
+# the repository (`SHIPPED`, trained on the generated source data) is used when this copy has it. Otherwise a
+# **tiny PCM is trained for a few seconds** on the bundled `TRAIN_CITY` training split -- a classroom run that
+# shows the pipeline end to end, *not* a trained model. Either way the model has never seen `DATA_DIR`.
 
 # %%
+SHIPPED = paths.repo_root() / "checkpoints" / "pcm_lite.pt"  # the shipped checkpoint: swap the path here
+checkpoint = CHECKPOINT or (str(SHIPPED) if SHIPPED.is_file() else "")
 # one thread for the tiny classroom model: it gains nothing from two; on a busy machine two can be 10x slower
-model_threads = THREADS if (CHECKPOINT or FULL) else 1
-if CHECKPOINT:
-    model, mcfg, ckpt = load_checkpoint(CHECKPOINT)
-    label = f"checkpoint {Path(CHECKPOINT).name} (epoch {ckpt.get('epoch', '?')})"
+model_threads = THREADS if (checkpoint or FULL) else 1
+if checkpoint:
+    model, mcfg, ckpt = load_checkpoint(checkpoint)
+    label = f"checkpoint {Path(checkpoint).name} (epoch {ckpt.get('epoch', '?')})"
 else:
     mcfg = get_config("lite")
     if not FULL:  # a model small enough to take a few optimiser steps in seconds on 2 cores
@@ -386,8 +439,10 @@ else:
     label = f"PCM, {run['steps']} steps on {TRAIN_CITY}/train ({run['wall_s']:.0f} s): classroom run"
     print(f"trained {run['steps']} steps in {run['wall_s']:.1f} s on {run['n_train']} samples")
 same = mcfg.features == cfg.features  # reuse the samples above; a checkpoint with other sizes cuts them again
+t0 = time.perf_counter()
 results[label] = evaluate(model, [views[db] for db in databases], mcfg, dataset=ds if same else None,
                           threads=model_threads)
+eval_s[label] = time.perf_counter() - t0
 set_threads(THREADS)
 display(Markdown(markdown_table([r for n, res in results.items() for r in metric_rows(n, res)], COLUMNS)))
 
@@ -399,6 +454,22 @@ print(f"{label}: minFDE6 {np.mean(res['per_sample']['minFDE6']):.2f} m vs CV "
 
 
 # %% [markdown]
+# The same evaluations split by motion (section 6b): how many samples each class has, and minFDE6 on them. A
+# method can win "all" by doing well on the common class only; read the rows with their counts.
+
+# %%
+rows = []
+for cls, row in results["CV"]["motion"].items():
+    rows.append((cls, row["n"], *(f"{res['motion'][cls]['minFDE6']:.2f}" if res["motion"][cls]["n"] else "–"
+                                  for res in results.values())))
+table(["motion", "samples", *(f"{n} minFDE6" for n in results)], rows)
+print(motion_markdown(results[label]["motion"], label))
+
+# %%
+for name, res in results.items():
+    assert sum(res["motion"][c]["n"] for c in SPEED_CLASSES) == res["n"], f"{name}: every sample in one class"
+
+# %% [markdown]
 # Read the table honestly: with the default parameters the PCM row is a seconds-long classroom run on one
 # synthetic city (20 steps of batch 16 on a model with d = 32), so whether it lands above or below CV says
 # nothing about PCM's zero-shot quality -- its rollouts start from the bicycle-model prior of notebook 02, which
@@ -407,7 +478,45 @@ print(f"{label}: minFDE6 {np.mean(res['per_sample']['minFDE6']):.2f} m vs CV "
 # checkpoint as `CHECKPOINT`; the paper's cross-dataset tables (Section IV-E) compare exactly such rows.
 
 # %% [markdown]
-# ## 10. Exercises
+# ## 10. From a few scenes to a full nuScenes or Waymo
+#
+# What changes when `DATA_DIR` is a whole converted dataset instead of a few scenes:
+#
+# - **Conversion**: section 1's commands (`convert_nuscenes --split v1.0-trainval`, `convert_waymo` on the
+#   `training_20s` or motion tfrecords), one database per worker; point every command at the parent folder.
+# - **Targets**: keep the benchmark rule for files without `tracks_to_predict` (the default). Waymo motion files
+#   list their own targets and keep them. `pcm-lite evaluate --targets all --stride 0` gives the old selection
+#   (every vehicle at one anchor), e.g. to see how much parked cars change a number.
+# - **Stride**: 10 steps (1 s) gives 12 overlapping windows per 20 s scene; a larger stride gives fewer, less
+#   correlated samples (`FeatureConfig.anchor_stride`, `pcm-lite evaluate --stride`). Windows of one recording
+#   are always split together (`pcm_lite.data.dataset.scene_key`), so validation never sees a training scene.
+# - **Run time**: the cell below measures, on `DATA_DIR`, what one scenario costs to featurise and one sample to
+#   evaluate, and scales it up. Real scenes hold more agents and map than the synthetic ones, so measure on a
+#   few real scenes before planning a full run.
+
+# %%
+t0 = time.perf_counter()
+fresh = dataset.ScenarioDataset([views[db] for db in databases], cfg.features, cache=False, verbose=False)
+feat_s = (time.perf_counter() - t0) / max(fresh.num_scenarios, 1)  # s per scenario
+per_scene = len(fresh) / max(fresh.num_scenarios, 1)  # samples per scenario
+per_sample = {name: eval_s[name] / max(results[name]["n"], 1) for name in eval_s}  # s per sample
+rows = []
+for what, scenes in (("this DATA_DIR", fresh.num_scenarios), ("nuScenes v1.0-trainval (850 scenes)", 850),
+                     ("10,000 Waymo 20 s scenes", 10_000)):
+    row = [what, scenes, f"{scenes * per_scene:,.0f}", f"{scenes * feat_s / 60:.1f}"]
+    row += [f"{scenes * per_scene * per_sample[n] / 60:.1f}" for n in per_sample]
+    rows.append(row)
+table(["data", "scenarios", "samples (est.)", "featurise (min)", *(f"evaluate {n} (min)" for n in per_sample)],
+      rows)
+print(f"measured on {data_root.name}: {feat_s:.3f} s per scenario to featurise (cache off), {per_scene:.1f} "
+      f"samples per scenario; per sample: " + ", ".join(f"{n} {1000 * v:.2f} ms" for n, v in per_sample.items()))
+
+# %%
+assert len(fresh) == len(ds) and fresh.num_scenarios == ds.num_scenarios, "the cache changes nothing"
+assert feat_s > 0 and all(v > 0 for v in per_sample.values())
+
+# %% [markdown]
+# ## 11. Exercises
 #
 # Each exercise has a cell for your code and a check cell below it: run both.
 
@@ -458,7 +567,7 @@ def pcm_lite_anchor(sc, fcfg):
 
 H, F = cfg.features.history_steps, cfg.features.future_steps
 compared = 0
-for db_name, sid, T, cti, anchor, _, _, n_targets, skipped in per_scenario:  # the scenarios of section 5
+for db_name, sid, T, cti, anchor, _, _, n_targets, skipped, _ in per_scenario:  # the scenarios of section 5
     if n_targets == 0 and skipped == "-":
         continue  # no vehicle to predict: the package's answer cannot be told apart from None here
     want = None if isinstance(skipped, dict) and skipped.get("ambiguous_anchor") else anchor
@@ -521,12 +630,16 @@ print("min_ade OK")
 #   database, a merged one, or a folder of many -- is `DATA_DIR` here.
 # - `pcm_lite` reads every converter variant it has seen through a restricted unpickler, canonicalises it, and
 #   counts what it fixes and skips (`pcm-lite inspect`, `ScenarioDataset.report()`); targets and the anchor step
-#   follow stated rules when a file leaves them open.
+#   follow stated rules when a file leaves them open: the listed `tracks_to_predict`, else moving vehicles valid
+#   over the window (benchmark rule), in a window every second of a long scene.
+# - Every evaluation is split by motion (stationary / slow / moving, straight / turning) with counts, so parked
+#   cars can neither hide nor dominate a number; windows of one recording never straddle a split.
 # - The evaluation is the same for baselines and models: `pcm_lite.evaluation.evaluate.evaluate` on a `ScenarioDataset`,
 #   aggregated per database with `pcm_lite.evaluation.metrics.aggregate`. A seconds-long classroom PCM does not beat CV;
 #   a checkpoint from notebook 07 / `pcm-lite train` is what to evaluate here.
-# - Used from `pcm_lite`: `scenarionet` (`find_databases`: every database under a folder, merged ones once),
-#   `features` (`choose_anchor`, `target_selection`), `dataset`, `evaluate`, `metrics`, `baselines`, `train`,
+# - Used from `pcm_lite`: `scenarionet` (`resolve_databases` / `find_databases`: every database under a folder,
+#   merged ones once), `features` (`choose_anchor`, `anchor_steps`, `target_selection`), `dataset`, `evaluate`,
+#   `evaluation.motion`, `metrics`, `baselines`, `train`,
 #   `viz`, `cli.inspect`. This is the last notebook: the course map in `notebooks/README.md` sends you back
 #   to any part.
 #
@@ -535,6 +648,6 @@ print("min_ade OK")
 # - ScenarioNet documentation, "Operations" and the per-dataset pages (Waymo, nuScenes, nuPlan); Li et al.,
 #   *ScenarioNet*, NeurIPS 2023 datasets track.
 # - UniTraj (Feng et al., ECCV 2024): the cross-dataset protocol and metrics the paper follows.
-# - The module docstrings of `pcm_lite.data.scenarionet` and `pcm_lite.data.canonical`: the converter variants
-#   this reader handles and the decisions it makes where the format leaves them open.
+# - The module docstrings of `pcm_lite.data.scenarionet`, `pcm_lite.data.canonical` and `pcm_lite.data.features`:
+#   the converter variants this reader handles and the decisions it makes where the format leaves them open.
 # - The paper's Section IV-A/IV-E: nuScenes, nuPlan (Pittsburgh) and WOMD, trained on one and tested on another.
