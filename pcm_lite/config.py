@@ -81,6 +81,11 @@ class ModelConfig:
     use_ode: bool = True  #: CausalODE queries; False -> learned queries (Wayformer-style)
     use_disentangle: bool = True  #: intervention do(Z_M^-) + L_do; False -> neither
     ode_residual: bool = True  #: decoder predicts a residual on top of the ODE rollout
+    #: the residual's form (ode_residual heads only; direct heads are per step): "bspline" (a cubic B-spline
+    #: over the horizon, 0 at t_H: smooth paths) or "per_step" (60 free offsets, the head before the spline;
+    #: see pcm_lite/model/decoder.py). A stored config without this key predates it: per_step
+    residual_basis: str = "bspline"
+    residual_basis_size: int = 8  #: free control points per axis of the "bspline" residual (>= 2)
     lambda_do: float = 1.0  #: lambda, weight of L_do in Eq. (7)
 
 
@@ -113,13 +118,14 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> Config:
-        """Rebuild from :meth:`to_dict` output (unknown keys are an error, missing keys take defaults)."""
+        """Rebuild from :meth:`to_dict` output (unknown keys are an error, missing keys take defaults; one
+        exception: a model config without ``residual_basis`` predates it and gets ``"per_step"``)."""
         feats = dict(d.get("features", {}))
         if "predict_types" in feats:
             feats["predict_types"] = tuple(feats["predict_types"])
         return cls(
             features=FeatureConfig(**feats),
-            model=ModelConfig(**d.get("model", {})),
+            model=ModelConfig(**_stored_model(d.get("model", {}))),
             train=TrainConfig(**d.get("train", {})),
             name=d.get("name", "custom"),
         )
@@ -127,6 +133,15 @@ class Config:
     def replace(self, **model_overrides) -> Config:
         """Return a copy with some ``ModelConfig`` fields changed (for ablations and sweeps)."""
         return dataclasses.replace(self, model=dataclasses.replace(self.model, **model_overrides))
+
+
+def _stored_model(model: dict) -> dict:
+    """A stored model config as :class:`ModelConfig` reads it: one without ``residual_basis`` was written
+    before that field existed, when the residual head was per step, so it gets ``"per_step"``."""
+    model = dict(model)
+    if model and "residual_basis" not in model:
+        model["residual_basis"] = "per_step"
+    return model
 
 
 def lite() -> Config:

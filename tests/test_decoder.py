@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from pcm_lite.config import lite
-from pcm_lite.model.decoder import CausalODEDecoder, RolloutQuery, rollout_features
+from pcm_lite.model.decoder import (
+    CausalODEDecoder,
+    RolloutQuery,
+    SplineResidualHead,
+    bspline_basis,
+    rollout_features,
+)
 from pcm_lite.model.losses import RHO_LIMIT
 
 
@@ -40,10 +46,10 @@ def test_query_has_per_mode_embedding():
         q(torch.zeros(1, 6, 30, 4))
 
 
-@pytest.mark.parametrize("residual", [True, False])
-def test_shapes_attention_and_residual_prior(residual):
+@pytest.mark.parametrize("residual,basis", [(True, "bspline"), (True, "per_step"), (False, "bspline")])
+def test_shapes_attention_and_residual_prior(residual, basis):
     cfg, C = _ctx()
-    dec = CausalODEDecoder(dataclasses.replace(cfg, ode_residual=residual)).eval()
+    dec = CausalODEDecoder(dataclasses.replace(cfg, ode_residual=residual, residual_basis=basis)).eval()
     with torch.no_grad():
         S = dec.rollout(_state0())
         out = dec(C, S, return_attn=True)
@@ -142,3 +148,50 @@ def test_kinematic_context_conditions_the_rollout():
     # the paper's form ignores a context argument it was not built for
     plain = CausalODEDecoder(lite().model)
     assert torch.equal(plain.rollout(_state0(1), left), plain.rollout(_state0(1)))
+
+
+def test_spline_basis_starts_at_zero_sums_to_one_and_is_smooth():
+    T, K = 60, 8
+    phi = bspline_basis(T, K)  # (T, K)
+    assert phi.shape == (T, K) and (phi >= 0).all()
+    # 0 at t_H and leaving it with zero slope: the first steps grow like t^2
+    assert phi[0].sum() < 0.03 and phi[1].sum() / phi[0].sum() == pytest.approx(4.0, rel=0.1)
+    assert torch.allclose(phi[T // 2 :].sum(-1), torch.ones(T - T // 2), atol=1e-5)  # partition of unity
+    assert phi[-1, -1] == pytest.approx(1.0)  # clamped: the last control point is the end point
+    d3 = torch.diff(phi, n=3, dim=0).abs().max()
+    assert d3 < 0.02  # a unit control point moves the third difference by < 2 %, a per-step offset by 100 %
+    with pytest.raises(ValueError, match="residual_basis_size"):
+        bspline_basis(T, 1)
+
+
+def test_default_residual_is_a_spline_zero_when_untrained_and_smooth_when_trained():
+    cfg, C = _ctx()
+    assert cfg.residual_basis == "bspline"
+    dec = CausalODEDecoder(cfg).eval()
+    assert isinstance(dec.head, SplineResidualHead)
+    with torch.no_grad():
+        S = dec.rollout(_state0())
+        assert torch.equal(dec(C, S)["traj"][..., :2], S[..., :2])  # untrained: exactly the rollout
+        torch.nn.init.normal_(dec.head.weight, std=0.05)  # as after training: non-zero control points
+        smooth = dec(C, S)["traj"][..., :2] - S[..., :2]  # (B, m, T, 2) the residual, metres
+    old = CausalODEDecoder(dataclasses.replace(cfg, residual_basis="per_step")).eval()
+    with torch.no_grad():
+        torch.nn.init.normal_(old.head.weight, std=0.05)
+        wobbly = old(C, S)["traj"][..., :2] - S[..., :2]
+    assert smooth.abs().max() > 0.1  # a real correction, metres
+    # jerk of the residual per metre of correction: bounded by the basis, far below the per-step head's
+    jerk = lambda r: torch.diff(r, n=3, dim=-2).norm(dim=-1).amax(-1) / r.norm(dim=-1).amax(-1)  # noqa: E731
+    assert (jerk(smooth) <= 8 * 0.02).all()
+    assert float(jerk(smooth).max()) < 0.1 * float(jerk(wobbly).min())
+    # zero value and slope at t_H: the offset grows like t^2 over the first steps (a kink would give t)
+    first, second = smooth[..., 0, :].norm(dim=-1), smooth[..., 1, :].norm(dim=-1)
+    assert (second > 3 * first).all()
+
+
+def test_direct_heads_stay_per_step_and_bad_values_are_refused():
+    cfg, _ = _ctx()
+    for over in ({"use_ode": False}, {"ode_residual": False}):
+        dec = CausalODEDecoder(dataclasses.replace(cfg, **over))
+        assert isinstance(dec.head, torch.nn.Linear) and dec.head.out_features == 60 * 5
+    with pytest.raises(ValueError, match="residual_basis"):
+        CausalODEDecoder(dataclasses.replace(cfg, residual_basis="dct"))

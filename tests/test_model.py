@@ -238,3 +238,26 @@ def test_kinematic_ode_context_reaches_the_rollout_through_the_model():
         assert torch.allclose(model(b)["rollout"], model(b2)["rollout"], atol=1e-6)
         b3 = _turning(_batch(cfg, B=4), -0.3, -1.0)  # the same states, turning the other way
         assert (model(b)["rollout"] - model(b3)["rollout"]).abs().max() > 1e-3
+
+
+def test_a_checkpoint_from_before_the_spline_head_loads_with_the_per_step_head(tmp_path):
+    """A stored config without ``residual_basis`` predates it: its per-step head loads; a misfit is clear."""
+    from pcm_lite.config import Config
+    from pcm_lite.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from pcm_lite.model.decoder import SplineResidualHead
+
+    cfg = lite()
+    assert Config.from_dict(cfg.to_dict()) == cfg and cfg.model.residual_basis == "bspline"
+    assert isinstance(build_model("pcm", cfg).decoder.head, SplineResidualHead)
+    old = build_model("pcm", cfg.replace(residual_basis="per_step"))
+    stored = cfg.to_dict()
+    del stored["model"]["residual_basis"], stored["model"]["residual_basis_size"]
+    save_checkpoint(tmp_path / "old.pt", state_dict=old.state_dict(), config=stored)
+    model, got, _ = load_checkpoint(tmp_path / "old.pt")
+    assert got.model.residual_basis == "per_step" and isinstance(model.decoder.head, torch.nn.Linear)
+    b = _batch(cfg, B=2)
+    with torch.no_grad():
+        assert torch.equal(model(b)["traj"], old.eval()(b)["traj"])
+    save_checkpoint(tmp_path / "misfit.pt", state_dict=old.state_dict(), config=cfg.to_dict())
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_checkpoint(tmp_path / "misfit.pt")

@@ -9,6 +9,7 @@
           q <- q + SelfAttn(q)        among the m modes
           q <- q + FFN(q) ]
     Y = Linear(q)  -> (mu_x, mu_y, log sigma_x, log sigma_y, rho) x 60 steps, plus one logit per mode
+                      (mu of the residual head: rollout + Phi W_c q, Phi a fixed cubic B-spline basis)
 
 Decisions where the paper is silent (quoted in notebook 05):
 
@@ -20,6 +21,21 @@ Decisions where the paper is silent (quoted in notebook 05):
   the offset's weights start at zero, so an untrained decoder predicts exactly the physics rollout and
   training learns corrections. With ``ode_residual=False`` (the paper's literal "final linear projection
   to produce Y") the head predicts ``mu = 20 m * out`` directly and the rollout only shapes the queries.
+* **A smooth residual** (``cfg.residual_basis``, default ``"bspline"``, :class:`SplineResidualHead`). The
+  offset is a clamped cubic B-spline over the horizon: ``offset_j = Phi c_j``, ``Phi`` (60, K) fixed,
+  ``c_j = W_c q_j + b_c`` K = ``cfg.residual_basis_size`` (8) control points per axis, the spline's first
+  two control points pinned to 0 so that the offset and its rate are 0 at t_H: the path leaves the present
+  position with the measured velocity, which the rollout already has. This is
+  still the paper's final linear projection of the causal attention output (Y = W q with W = Phi W_c),
+  restricted to a K-dimensional space of smooth paths: a cubic spline has a piecewise-constant third
+  derivative, so the residual cannot add step-to-step noise (the 60 free offsets of ``"per_step"``, the
+  head before, let the trained best modes zig-zag around the smooth rollout). Why a B-spline: each
+  control point acts locally (about 2 s around its knot), so a near-term correction does not bend the far
+  end; the basis sums to 1, so a control point is an offset in units of 20 m; and the neural ODE stays
+  the paper's (no context-dependent controls, one rollout shared by both branches). ``log sigma`` and
+  ``rho`` stay per step: they do not move the path, and per-step uncertainty is what the GMM loss
+  calibrates. ``"per_step"`` keeps the older head (checkpoints made before this choice load with it);
+  direct heads (Wayformer-lite, ``pcm_no_ode``, ``pcm_direct``) are per-step either way.
   Every head's mu rows start at zero (a direct head then first predicts a standing car): with nn.Linear's
   random init each of the 60 steps gets its own ~12 m offset, and 20 epochs of training left
   Wayformer-lite's best modes zig-zagging around the path (the full plan of ``pcm-lite reproduce``, before
@@ -40,6 +56,7 @@ Decisions where the paper is silent (quoted in notebook 05):
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -52,6 +69,7 @@ from pcm_lite.model.neural_ode import NeuralODE
 from pcm_lite.physics.baselines import estimate_yaw_rate, recent_window
 
 ODE_CONTEXTS: tuple[str, ...] = ("none", "kinematic")  #: values of ModelConfig.ode_context
+RESIDUAL_BASES: tuple[str, ...] = ("bspline", "per_step")  #: values of ModelConfig.residual_basis
 YAW_RATE_SCALE: float = 0.5  #: rad/s; the measured yaw rate enters the ODE MLPs divided by this
 ACCEL_SCALE: float = 3.0  #: m/s^2; the measured acceleration enters the ODE MLPs divided by this
 _AGENT_CH = {n: i for i, n in enumerate(AGENT_FEATURES)}  # channel name -> index of Batch.agents
@@ -76,6 +94,64 @@ def kinematic_context(agents: torch.Tensor, agents_mask: torch.Tensor, window_s:
     accel = (w * a_lon).sum(-1) / w.sum(-1).clamp(min=1.0)  # (B,) m/s^2
     ctx = torch.stack([omega / YAW_RATE_SCALE, accel / ACCEL_SCALE], dim=-1)  # (B, 2)
     return torch.nan_to_num(ctx).clamp(-3.0, 3.0)
+
+
+def bspline_basis(num_steps: int, size: int, degree: int = 3) -> torch.Tensor:
+    """The residual's basis ``Phi``: ``(num_steps, size)``, a clamped uniform B-spline at t = 1 .. T steps.
+
+    ``size + 2`` control points over [0, T] with uniform interior knots; the first two (the only functions
+    with a value or a slope at t = 0, i.e. t_H) are dropped, so every combination ``Phi c`` is 0 at t_H and
+    leaves it with zero velocity: the path starts where the car is, with the rollout's (measured) velocity.
+    Rows sum to 1 less the dropped functions' share (the full basis is a partition of unity).
+    """
+    n = size + 2  # control points, the first two pinned to 0
+    if size < max(degree - 1, 1):
+        raise ValueError(f"ModelConfig.residual_basis_size must be >= {max(degree - 1, 1)} for a "
+                         f"degree-{degree} spline, got {size}")
+    inner = np.linspace(0.0, 1.0, n - degree + 1)[1:-1]  # (n - degree - 1,) interior knots
+    knots = np.concatenate([np.zeros(degree + 1), inner, np.ones(degree + 1)])  # (n + degree + 1,)
+    tau = np.arange(1, num_steps + 1) / num_steps  # (T,) t_H + 1 .. t_H + T on [0, 1]
+    basis = ((knots[None, :-1] <= tau[:, None]) & (tau[:, None] < knots[None, 1:])).astype(np.float64)
+    basis[tau >= 1.0] = 0.0
+    basis[tau >= 1.0, np.flatnonzero(knots[:-1] < knots[1:])[-1]] = 1.0  # tau = 1 ends the last interval
+    for p in range(1, degree + 1):  # Cox-de Boor
+        nxt = np.zeros((num_steps, len(knots) - 1 - p))
+        for i in range(nxt.shape[1]):
+            if knots[i + p] > knots[i]:
+                nxt[:, i] += (tau - knots[i]) / (knots[i + p] - knots[i]) * basis[:, i]
+            if knots[i + p + 1] > knots[i + 1]:
+                nxt[:, i] += (knots[i + p + 1] - tau) / (knots[i + p + 1] - knots[i + 1]) * basis[:, i + 1]
+        basis = nxt  # (T, n) at the end
+    return torch.from_numpy(basis[:, 2:]).float()  # (T, size)
+
+
+class SplineResidualHead(nn.Module):
+    """The final linear projection with a smooth mu: ``h (..., d) -> (..., T * 5)``, as the per-step head.
+
+    Per step ``(offset_x, offset_y, log sigma_x, log sigma_y, rho_raw)``; the offsets are
+    ``Phi (W_c h + b_c)`` (:func:`bspline_basis`, ``weight`` = W_c (2K, d) and ``bias`` = b_c, both zero at
+    init so that the untrained offset is exactly 0), the other three channels a per-step ``nn.Linear``
+    (``scale``). The
+    decoder turns the offsets into ``mu = rollout + 20 m * offset`` as it does for the per-step head.
+    """
+
+    def __init__(self, d: int, future_steps: int, size: int):
+        super().__init__()
+        self.future_steps, self.size = future_steps, size
+        self.weight = nn.Parameter(torch.zeros(2 * size, d))  # W_c: K control points x (x, y)
+        self.bias = nn.Parameter(torch.zeros(2 * size))
+        self.scale = nn.Linear(d, future_steps * 3)  # log sigma_x, log sigma_y, rho per step
+        self.register_buffer("basis", bspline_basis(future_steps, size), persistent=False)  # (T, K)
+
+    def offsets(self, h: torch.Tensor) -> torch.Tensor:
+        """The smooth offsets ``Phi c``: ``h (..., d) -> (..., T, 2)`` (in units of 20 m)."""
+        c = nn.functional.linear(h, self.weight, self.bias).unflatten(-1, (self.size, 2))  # (..., K, 2)
+        return torch.einsum("tk,...kc->...tc", self.basis, c)  # (..., T, 2)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        """Offsets and per-step uncertainty, flattened as the per-step head's ``(..., T * 5)``."""
+        rest = self.scale(h).unflatten(-1, (self.future_steps, 3))  # (..., T, 3)
+        return torch.cat([self.offsets(h), rest], dim=-1).flatten(-2)  # (..., T * 5)
 
 
 def rollout_features(rollout: torch.Tensor) -> torch.Tensor:
@@ -167,9 +243,15 @@ class CausalODEDecoder(nn.Module):
             CausalAttentionLayer(d, cfg.num_heads, cfg.ff_mult, cfg.dropout) for _ in range(cfg.dec_layers)
         )
         self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, future_steps * 5)  # final linear projection to Y
         self.logit_head = nn.Linear(d, 1)
         self.residual = bool(cfg.use_ode and cfg.ode_residual)
+        if cfg.residual_basis not in RESIDUAL_BASES:
+            raise ValueError(f"ModelConfig.residual_basis must be one of {RESIDUAL_BASES}, "
+                             f"got {cfg.residual_basis!r}")
+        if self.residual and cfg.residual_basis == "bspline":  # final linear projection, smooth mu
+            self.head = SplineResidualHead(d, future_steps, cfg.residual_basis_size)
+            return
+        self.head = nn.Linear(d, future_steps * 5)  # final linear projection to Y, one row per step
         # The mu rows of the head start at zero. Residual head: the untrained decoder predicts exactly
         # the physics rollout. Direct head (Wayformer-lite, pcm_no_ode, pcm_direct): it predicts a
         # standing car, and the 60 steps start equal. With nn.Linear's random init, each step would get
