@@ -395,7 +395,7 @@ def qualitative_figure(
 def plot_overlap(hists: dict[str, dict[str, np.ndarray]], source: str, bins: dict[str, np.ndarray],
                  path=None):
     """Two panels: the share of test futures per |heading change| bin and per speed-at-t_H bin, one step line
-    per dataset (the source drawn thick), from :func:`pcm_lite.experiments.shift.overlap_rows`."""
+    per dataset (the source drawn thick and black), from :func:`pcm_lite.experiments.shift.overlap_rows`."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.4))
     panels = (("heading", "|heading change| over the future (°)"), ("speed", "speed at t_H (m/s)"))
@@ -404,7 +404,7 @@ def plot_overlap(hists: dict[str, dict[str, np.ndarray]], source: str, bins: dic
         for name, h in hists.items():
             main = name == source
             ax.step(edges[:-1], h[key], where="post", lw=2.4 if main else 1.1,
-                    color="k" if main else None, label=f"{name} (source)" if main else name)
+                    color="k" if main else None, label=name)
         ax.set(xlabel=xlabel, ylabel="share of test samples")
         _from_zero(ax, [float(h[key].max()) for h in hists.values()])
     axes[0].set_title("Manoeuvres: source vs target test futures", fontsize=10)
