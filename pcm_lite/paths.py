@@ -23,6 +23,11 @@ def sample_dir() -> Path:
     return REPO_ROOT / "data" / "sample"
 
 
+def checkpoints_dir() -> Path:
+    """Return ``checkpoints/``, the trained lite models that ship with the course (and their records)."""
+    return REPO_ROOT / "checkpoints"
+
+
 def figures_dir() -> Path:
     """Return ``figures/``, the committed static diagrams."""
     return REPO_ROOT / "figures"

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train PCM (or an ablation) on ScenarioNet folders"),
     "evaluate": ("evaluate", "evaluate a checkpoint or a baseline on ScenarioNet folders"),
     "reproduce": ("reproduce", "run the paper's experiments at laptop scale (the main job)"),
+    "checkpoints": ("checkpoints", "make, verify or list the trained lite models that ship in checkpoints/"),
     "bench": ("bench", "benchmarks that print their numbers (latency, throughput, data speed)"),
     "course": ("course", "instructor tools: build the student version, run every notebook"),
 }

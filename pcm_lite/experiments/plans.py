@@ -242,13 +242,14 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
     return out
 
 
-def prepare_datasets(plan: Plan, workdir: Path | None = None, jobs: int = 1) -> dict[str, dict[str, Path]]:
+def prepare_datasets(plan: Plan, workdir: Path | None = None, jobs: int = 1,
+                     train: bool = True) -> dict[str, dict[str, Path]]:
     """``{dataset: {'train': folder, 'test': folder}}`` of the zero-shot protocol, generated and cached.
 
     The source dataset gets a train split (``plan.n_dataset_train`` scenarios, seed ``plan.data_seed``) and
     a test split; every target gets a test split only (``plan.n_dataset_test`` scenarios, seed
-    ``data_seed + 1``: disjoint from training). Folders live under ``workdir`` or
-    :func:`pcm_lite.paths.cache_dir`.
+    ``data_seed + 1``: disjoint from training). ``train=False``: test splits only. Folders live under
+    ``workdir`` or :func:`pcm_lite.paths.cache_dir`.
     """
     targets = list(plan.targets) if plan.targets is not None else list(TARGETS)
     unknown = [t for t in targets if t not in DATASETS or t == SOURCE.name]
@@ -258,7 +259,7 @@ def prepare_datasets(plan: Plan, workdir: Path | None = None, jobs: int = 1) -> 
     out: dict[str, dict[str, Path]] = {}
     for name in [SOURCE.name, *targets]:
         splits = [("test", plan.n_dataset_test, plan.data_seed + 1)]
-        if name == SOURCE.name:
+        if name == SOURCE.name and train:
             splits.insert(0, ("train", plan.n_dataset_train, plan.data_seed))
         out[name] = {}
         for split, n, seed in splits:

@@ -1,0 +1,186 @@
+"""The trained lite models that ship with the course, in ``checkpoints/``: how they are made, loaded, checked.
+
+The notebooks that show a *trained* PCM (attention maps, predictions on the unseen datasets, the ablation)
+load these instead of training for minutes. Each ``checkpoints/<variant>.pt`` holds only the weights and
+the config (no optimiser state), loaded with ``weights_only=True``; beside it ``<variant>.json`` records how
+it was made (the command, the generated training data, the seed, the epochs), its SHA-256, and its metrics
+on the course's test sets (:func:`course_test_sets`: 12 generated scenarios of every dataset).
+``pcm-lite checkpoints verify`` re-evaluates a shipped model and compares with those metrics;
+``pcm-lite checkpoints make`` remakes every file from nothing but the generator (:data:`RECIPE`), on 2 CPU
+cores in a few minutes per model.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import math
+import platform
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from pcm_lite import paths
+from pcm_lite.data.synthetic.domains import SOURCE
+from pcm_lite.experiments.plans import LEARNED, Plan, prepare_datasets
+from pcm_lite.experiments.runs import evaluate_cities, variant_config
+from pcm_lite.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pcm_lite.training.loop import train, training_threads
+from pcm_lite.utils import atomic_write_text
+
+#: variant -> the name tables and notebooks use (the four rows of the ablation)
+SHIPPED: dict[str, str] = {
+    "pcm": "PCM-lite",
+    "wayformer": "Wayformer-lite",
+    "pcm_no_dis": "PCM w/o disentangle",
+    "pcm_no_ode": "PCM w/o ODE",
+}
+assert {LEARNED["PCM-lite"], LEARNED["Wayformer-lite"]} <= set(SHIPPED)
+#: how the shipped models are made: the full reproduction's source data (400 generated scenarios of the
+#: source dataset, generator seed 1000), training seed 0, 20 epochs of the lite preset
+RECIPE: dict[str, int] = {"n_train": 400, "data_seed": 1000, "seed": 0, "epochs": 20, "n_test": 12}
+REMAKE = "pcm-lite checkpoints make"  #: the one command that remakes every shipped file
+TOLERANCE = 1e-4  #: |recorded - re-evaluated| allowed for every metric
+
+
+def recipe_plan(n_test: int | None = None) -> Plan:
+    """The plan whose data and config :data:`RECIPE` describes (lite preset, every target dataset)."""
+    return Plan(name="shipped", epochs=RECIPE["epochs"], n_dataset_train=RECIPE["n_train"],
+                n_dataset_test=n_test or RECIPE["n_test"], data_seed=RECIPE["data_seed"])
+
+
+def course_test_sets(targets: Sequence[str] | None = None) -> dict[str, Path]:
+    """``{dataset: test folder}``: the source's and every target's 12 test scenarios (generated in a few
+    seconds and cached), on which the shipped metrics were recorded; ``targets`` picks some."""
+    plan = recipe_plan()
+    if targets is not None:
+        plan.targets = [t for t in targets if t != SOURCE.name]
+    data = prepare_datasets(plan, train=False)
+    return {name: d["test"] for name, d in data.items()}
+
+
+def shipped_path(variant: str = "pcm", folder: str | Path | None = None) -> Path:
+    """``checkpoints/<variant>.pt`` (or under ``folder``); a ``ValueError`` names the shipped variants."""
+    if variant not in SHIPPED:
+        raise ValueError(f"no shipped checkpoint for {variant!r}; shipped: {', '.join(SHIPPED)}")
+    return Path(folder or paths.checkpoints_dir()) / f"{variant}.pt"
+
+
+def sha256_of(path: Path) -> str:
+    """Hex SHA-256 of a file."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def read_record(variant: str = "pcm", folder: str | Path | None = None) -> dict:
+    """The JSON record beside a shipped checkpoint; a missing or unreadable one says how to remake it."""
+    pt = shipped_path(variant, folder)
+    js = pt.with_suffix(".json")
+    try:
+        return json.loads(js.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{js}: the record of the shipped {SHIPPED[variant]} checkpoint is missing; "
+                                f"remake both with `{REMAKE}`") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{js}: not a readable JSON record ({exc}); "
+                              f"remake it with `{REMAKE}`") from None
+
+
+def load_shipped(variant: str = "pcm", folder: str | Path | None = None):
+    """Load a shipped model: ``(model in eval mode, config, record)``.
+
+    The file's SHA-256 must match its record's; a missing, changed, truncated or corrupt file raises an error
+    that names the file and the command that remakes it (:data:`REMAKE`).
+    """
+    pt = shipped_path(variant, folder)
+    if not pt.is_file():
+        raise FileNotFoundError(f"{pt}: the shipped {SHIPPED[variant]} checkpoint is missing; remake it with "
+                                f"`{REMAKE}` (a few minutes per model on 2 cores)")
+    record = read_record(variant, folder)
+    digest = sha256_of(pt)
+    if digest != record.get("sha256"):
+        raise CheckpointError(f"{pt}: its SHA-256 does not match {pt.with_suffix('.json').name} (the file is "
+                              f"corrupt or was changed); remake it with `{REMAKE}`")
+    try:
+        model, cfg, _ = load_checkpoint(pt)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{exc}; remake it with `{REMAKE}`") from None
+    return model, cfg, record
+
+
+def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
+                   tests: dict[str, Path] | None = None) -> dict:
+    """Re-evaluate a shipped model on the course's test sets and compare with its record.
+
+    Returns ``{"max_abs_diff": float, "ok": bool, "metrics": {dataset: {metric: value}}}``; ``ok`` when every
+    recorded metric is reproduced within :data:`TOLERANCE`.
+    """
+    model, cfg, record = load_shipped(variant, folder)
+    tests = tests or course_test_sets([t for t in record["metrics"]])
+    now = evaluate_cities(model, cfg, {t: tests[t] for t in record["metrics"] if t in tests})
+    worst = 0.0
+    for t, rec in record["metrics"].items():
+        for k, v in rec.items():
+            if t in now and isinstance(v, (int, float)) and math.isfinite(v):
+                worst = max(worst, abs(float(now[t][k]) - float(v)))
+    return {"max_abs_diff": worst, "ok": worst <= TOLERANCE and set(now) == set(record["metrics"]),
+            "metrics": now}
+
+
+def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tuple(SHIPPED),
+                 progress: bool = True, threads: int | None = None) -> dict[str, dict]:
+    """Train every variant by :data:`RECIPE` and write ``<variant>.pt`` + ``<variant>.json`` to ``folder``.
+
+    The training run itself goes to the cache (its ``last.pt`` resumes an interrupted make); only the
+    weights and the config are shipped. The metrics are computed from the *written* file, so that loading it
+    reproduces them. Returns the records.
+    """
+    folder = Path(folder or paths.checkpoints_dir())
+    folder.mkdir(parents=True, exist_ok=True)
+    training_threads(threads)
+    plan = recipe_plan()
+    data = prepare_datasets(plan)
+    tests = {name: d["test"] for name, d in data.items()}
+    records = {}
+    for variant in variants:
+        shipped_path(variant, folder)  # validates the name
+        cfg = variant_config(plan.base_config(), variant, RECIPE["seed"])
+        run_dir = paths.cache_dir() / "shipped_runs" / variant
+        t0 = time.perf_counter()
+        res = train(cfg, [data[SOURCE.name]["train"]], out_dir=run_dir, model_name="pcm",
+                    resume=run_dir / "last.pt" if (run_dir / "last.pt").is_file() else None,
+                    threads=threads, progress=progress)
+        wall = time.perf_counter() - t0
+        _, _, ck = load_checkpoint(run_dir / "best.pt")
+        pt = save_checkpoint(folder / f"{variant}.pt", state_dict=ck["state_dict"], config=ck["config"],
+                             model_name=ck.get("model_name", "pcm"), metrics=ck.get("metrics", {}))
+        model, cfg2, _ = load_checkpoint(pt)
+        metrics = evaluate_cities(model, cfg2, tests)
+        record = {
+            "variant": variant,
+            "name": SHIPPED[variant],
+            "command": REMAKE,
+            "data": {"dataset": SOURCE.name, "train_scenarios": RECIPE["n_train"],
+                     "generator_seed": RECIPE["data_seed"], "test_scenarios_per_dataset": RECIPE["n_test"],
+                     "test_generator_seed": RECIPE["data_seed"] + 1,
+                     "train_samples": res.get("n_train"), "val_samples": res.get("n_val")},
+            "seed": RECIPE["seed"],
+            "epochs": RECIPE["epochs"],
+            "best_epoch": (res.get("best_metrics") or {}).get("epoch"),
+            "config": cfg2.to_dict(),
+            "sha256": sha256_of(pt),
+            "bytes": pt.stat().st_size,
+            "metrics": metrics,
+            "train_wall_s": round(wall, 1),
+            "made": {"date": datetime.date.today().isoformat(), "torch": torch.__version__,
+                     "python": platform.python_version(), "machine": platform.machine()},
+        }
+        atomic_write_text(pt.with_suffix(".json"), json.dumps(record, indent=1, default=float) + "\n")
+        records[variant] = record
+        if progress:
+            print(f"{SHIPPED[variant]}: {pt} ({record['bytes'] / 1e6:.2f} MB), "
+                  f"source minFDE6 {metrics[SOURCE.name]['minFDE6']:.3f} m", flush=True)
+    return records
+
