@@ -1,4 +1,4 @@
-"""``pcm-lite bench data``: how fast the data layer is (goals from the issue next to each number).
+"""``pcm-lite bench data``: how fast the data layer is (each number next to its goal).
 
 (a) synthetic scenarios generated per second (:func:`pcm_lite.data.synthetic.generate_scenario`, every city),
 goal >= 50/s on 2 cores: per city in one process, all cities in one process, and all cities in 2 worker
@@ -8,9 +8,12 @@ the scenarios come back to the parent as they would for writing, nothing is writ
 per second from canonical scenarios already in memory (:func:`pcm_lite.data.features.featurize_scenario`),
 lite
 and paper sizes, goal >= 500/s; (c) end to end: read + canonicalise + featurise over ``data/sample`` (and the
-real Waymo files when ``../shared`` is present). Every row gives the wall-clock rate, the rate per CPU second
-(all processes summed) and the *idle estimate* = per-CPU-s rate x processes, what otherwise idle cores would
-give (the wall rate falls below it on a busy machine).
+real Waymo files when :func:`pcm_lite.paths.shared_real_dir` finds them). Every row gives the wall-clock rate,
+the rate per CPU second (all processes summed) and the *idle estimate* = per-CPU-s rate x processes, what
+otherwise idle cores would give (the wall rate falls below it on a busy machine). Then (d)-(f), the cache
+(:mod:`pcm_lite.bench.shards`, skipped with ``--no-cache``): ``pcm-lite preprocess`` with 1 and 2 workers,
+streaming reads against the training step's consumption, and peak memory over a cache of >= 20,000
+paper-size samples (~8.5 GB, written to a temporary folder and removed).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import time
 from collections.abc import Callable
 
 from pcm_lite import paths
+from pcm_lite.bench import shards
 from pcm_lite.config import FeatureConfig, paper
 from pcm_lite.data import features, synthetic
 from pcm_lite.data.canonical import canonicalize
@@ -206,4 +210,8 @@ def run(args) -> dict:
     busy = [c / v for _, _, v, c, *_ in rows if v and c]
     if busy and max(busy) > 1.3:
         print(f"note: the machine is busy (wall rates up to {max(busy):.1f}x below per-CPU-s rates)")
+    if not getattr(args, "no_cache", False):
+        print(f"cache (pcm-lite preprocess, paper feature sizes{', quick: small sizes' if quick else ''}; "
+              f"load average {os.getloadavg()[0]:.2f} at the start):", flush=True)
+        results["cache"] = shards.run(quick)
     return results

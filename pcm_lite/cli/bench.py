@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=positive_int, default=None,
                         help="timed repetitions (default: the benchmark's own)")
     parser.add_argument("--quick", action="store_true", help="fewer repetitions, for a smoke run")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="data: leave out the cache rows (preprocess, streaming, peak memory; the full "
+                             "run writes ~8.5 GB to a temporary folder for a few minutes)")
     parser.add_argument("--json", default=None, help="also write the numbers to this JSON file "
                         "(default: print only)")
 
