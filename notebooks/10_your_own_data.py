@@ -65,6 +65,7 @@ from pcm_lite.data.scenario import Scenario, Track
 from pcm_lite.evaluation.evaluate import evaluate, markdown_table
 from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS, aggregate, compute_metrics
 from pcm_lite.evaluation.motion import SPEED_CLASSES, motion_labels, motion_markdown
+from pcm_lite.experiments.shipped import shipped_path
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.physics.baselines import CTRV, ConstantVelocity
 from pcm_lite.training.loop import train
@@ -420,7 +421,7 @@ for name, res in results.items():
 # shows the pipeline end to end, *not* a trained model. Either way the model has never seen `DATA_DIR`.
 
 # %%
-SHIPPED = paths.repo_root() / "checkpoints" / "pcm_lite.pt"  # the shipped checkpoint: swap the path here
+SHIPPED = shipped_path("pcm")  # checkpoints/pcm.pt, made by `pcm-lite checkpoints make` (one line to swap)
 checkpoint = CHECKPOINT or (str(SHIPPED) if SHIPPED.is_file() else "")
 # one thread for the tiny classroom model: it gains nothing from two; on a busy machine two can be 10x slower
 model_threads = THREADS if (checkpoint or FULL) else 1
