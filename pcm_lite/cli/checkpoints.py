@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="folder of the checkpoints (default: checkpoints/)")
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch threads for make (default: $PCM_LITE_THREADS or 1)")
+    parser.add_argument("--from-runs", default=None, metavar="RUNS",
+                        help="take finished seed-0 runs of a full `pcm-lite reproduce` (its runs/ folder: "
+                        "the same recipe) instead of training again (default: train)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (default: off)")
 
 
@@ -30,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the action; ``verify`` fails (one error line, exit 2) when a model misses its record."""
     if args.action == "make":
         print(f"training {len(args.variants)} model(s) by the recipe {RECIPE}", flush=True)
-        make_shipped(args.out, args.variants, progress=not args.no_progress, threads=args.threads)
+        make_shipped(args.out, args.variants, progress=not args.no_progress, threads=args.threads,
+                     from_runs=args.from_runs)
         return 0
     failed = []
     for v in args.variants:

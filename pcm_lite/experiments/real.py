@@ -152,7 +152,7 @@ def real_tables(plan: Plan, reg, zs_keys: dict, folders: Sequence[str | Path], o
     sim = _evaluate_all({**learned, **_baselines(cfg)}, cfg, datasets)
     written = {"real_sim_to_real": write_table(
         _rows(sim), cols, out_dir, "real_sim_to_real",
-        f"Sim-to-real: trained on the generated source ({reg.source}), evaluated on real data", warning)}
+        f"Sim-to-real: trained on the generated {reg.source} dataset, evaluated on real data", warning)}
 
     source = "waymo" if "waymo" in datasets else max(datasets, key=lambda d: len(datasets[d]))
     targets = {d: ds for d, ds in datasets.items() if d != source}

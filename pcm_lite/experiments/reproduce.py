@@ -125,7 +125,7 @@ def reproduce(
         for city, c in counts.items():
             print(f"  {city}: {count_text(c)}", flush=True)
         print(
-            f"reproduce [{plan.label()}]: source {source}, {len(data)} cities, {len(reg.specs)} distinct "
+            f"reproduce [{plan.label()}]: source {source}, {len(data)} test sets, {len(reg.specs)} distinct "
             f"training runs for {n_requests} table cells (shared where the config is identical)",
             flush=True,
         )

@@ -26,7 +26,7 @@ import torch
 from pcm_lite import paths
 from pcm_lite.data.synthetic.domains import SOURCE
 from pcm_lite.experiments.plans import LEARNED, Plan, prepare_datasets
-from pcm_lite.experiments.runs import evaluate_cities, variant_config
+from pcm_lite.experiments.runs import evaluate_cities, run_key, variant_config
 from pcm_lite.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pcm_lite.training.loop import train, training_threads
 from pcm_lite.utils import atomic_write_text
@@ -130,12 +130,15 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
 
 
 def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tuple(SHIPPED),
-                 progress: bool = True, threads: int | None = None) -> dict[str, dict]:
+                 progress: bool = True, threads: int | None = None,
+                 from_runs: str | Path | None = None) -> dict[str, dict]:
     """Train every variant by :data:`RECIPE` and write ``<variant>.pt`` + ``<variant>.json`` to ``folder``.
 
     The training run itself goes to the cache (its ``last.pt`` resumes an interrupted make); only the
-    weights and the config are shipped. The metrics are computed from the *written* file, so that loading it
-    reproduces them. Returns the records.
+    weights and the config are shipped. ``from_runs``: the ``runs/`` folder of a full ``pcm-lite reproduce``,
+    whose seed-0 runs of these variants have exactly this recipe (same generated data, config and seed, so
+    the same weights): a finished one is taken instead of training again. The metrics are computed from the
+    *written* file, so that loading it reproduces them. Returns the records.
     """
     folder = Path(folder or paths.checkpoints_dir())
     folder.mkdir(parents=True, exist_ok=True)
@@ -147,11 +150,22 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
     for variant in variants:
         shipped_path(variant, folder)  # validates the name
         cfg = variant_config(plan.base_config(), variant, RECIPE["seed"])
+        train_folder = data[SOURCE.name]["train"]
         run_dir = paths.cache_dir() / "shipped_runs" / variant
+        reused = None
+        if from_runs is not None:
+            done = Path(from_runs) / f"{variant}_{run_key(cfg, train_folder, None)}_s{RECIPE['seed']}"
+            if (done / "result.json").is_file() and (done / "best.pt").is_file():
+                reused, run_dir = done, done
         t0 = time.perf_counter()
-        res = train(cfg, [data[SOURCE.name]["train"]], out_dir=run_dir, model_name="pcm",
-                    resume=run_dir / "last.pt" if (run_dir / "last.pt").is_file() else None,
-                    threads=threads, progress=progress)
+        if reused is None:
+            res = train(cfg, [train_folder], out_dir=run_dir, model_name="pcm",
+                        resume=run_dir / "last.pt" if (run_dir / "last.pt").is_file() else None,
+                        threads=threads, progress=progress)
+        else:
+            history = json.loads((run_dir / "history.json").read_text())
+            best = min(history, key=lambda h: h.get("val_brier_minFDE", math.inf))
+            res = {"best_metrics": best, "n_train": None, "n_val": None}
         wall = time.perf_counter() - t0
         _, _, ck = load_checkpoint(run_dir / "best.pt")
         pt = save_checkpoint(folder / f"{variant}.pt", state_dict=ck["state_dict"], config=ck["config"],
@@ -162,6 +176,8 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
             "variant": variant,
             "name": SHIPPED[variant],
             "command": REMAKE,
+            "trained_by": ("this command" if reused is None else
+                           f"the seed-0 {variant} run of `pcm-lite reproduce` ({reused.name}), same recipe"),
             "data": {"dataset": SOURCE.name, "train_scenarios": RECIPE["n_train"],
                      "generator_seed": RECIPE["data_seed"], "test_scenarios_per_dataset": RECIPE["n_test"],
                      "test_generator_seed": RECIPE["data_seed"] + 1,
