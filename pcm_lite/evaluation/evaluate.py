@@ -1,4 +1,5 @@
-"""Evaluation: the four UniTraj metrics of any checkpoint or baseline on any ScenarioNet folder.
+"""Evaluation: the metrics of :data:`pcm_lite.evaluation.metrics.METRICS` (the four UniTraj ones, off-road
+rate, jerk and curvature rate) of any checkpoint or baseline on any ScenarioNet folder.
 
 A *predictor* is anything with ``forward(batch) -> {'traj': (B, m, 60, >=2), 'logits': (B, m)}``: a trained
 PCM / Wayformer-lite (evaluated in eval mode, so only the original branch runs -- the intervened branch is
