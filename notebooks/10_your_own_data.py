@@ -69,7 +69,7 @@ from pcm_lite.experiments.shipped import shipped_path
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.physics.baselines import CTRV, ConstantVelocity
 from pcm_lite.training.loop import train
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (the classroom training run)
@@ -572,7 +572,8 @@ for db_name, sid, T, cti, anchor, _, _, n_targets, skipped, _ in per_scenario:  
     if n_targets == 0 and skipped == "-":
         continue  # no vehicle to predict: the package's answer cannot be told apart from None here
     want = None if isinstance(skipped, dict) and skipped.get("ambiguous_anchor") else anchor
-    got = anchor_step(cti, T, history_steps=H, future_steps=F)
+    with forbid(features.choose_anchor, features.target_selection):  # yours must not call the package's
+        got = anchor_step(cti, T, history_steps=H, future_steps=F)
     assert got == want, f"{db_name}/{sid} (T = {T}, current_time_index = {cti}): expected {want}, got {got}"
     compared += 1
 assert compared > 0, "at least one scenario of section 5 should be compared"
@@ -583,7 +584,8 @@ for fcfg in (cfg.features, shorter):
     H, F = fcfg.history_steps, fcfg.future_steps
     for length, cti in cases:
         want = pcm_lite_anchor(hand_made(length, cti), fcfg)
-        got = anchor_step(cti, length, history_steps=H, future_steps=F)
+        with forbid(features.choose_anchor, features.target_selection):
+            got = anchor_step(cti, length, history_steps=H, future_steps=F)
         assert got is None or isinstance(got, (int, np.integer)), "anchor_step should return an int or None"
         call = f"anchor_step({cti}, {length}, history_steps={H}, future_steps={F})"
         assert got == want, f"{call}: pcm_lite uses {want}, got {got}"
@@ -611,16 +613,17 @@ def min_ade(traj, target, target_mask):
 # %% tags=["check"]
 batch = dataset.collate([ds[i] for i in range(min(32, len(ds)))])
 out = ConstantVelocity()(batch)
-got = min_ade(out["traj"], batch.target, batch.target_mask)
+fake = torch.zeros(1, 2, 3, 2)  # two modes: one perfect, one 1 m off -- but only at an invalid step
+fake[0, 1, 2] = 1.0
+with forbid(compute_metrics):  # yours must not call the package's
+    got = min_ade(out["traj"], batch.target, batch.target_mask)
+    got_fake = min_ade(fake, torch.zeros(1, 3, 2), torch.tensor([[True, True, False]]))
 want = compute_metrics(out["traj"], out["logits"], batch.target, batch.target_mask)["minADE6"]
 assert torch.is_tensor(got) and got.shape == want.shape, f"min_ade should return a tensor {tuple(want.shape)}"
 if (~batch.target_mask).any():
     print(f"{int((~batch.target_mask).sum())} invalid future steps in this batch: the mask matters")
 check_close("min_ade vs compute_metrics['minADE6']", got, want, atol=1e-4)
-fake = torch.zeros(1, 2, 3, 2)  # two modes: one perfect, one 1 m off -- but only at an invalid step
-fake[0, 1, 2] = 1.0
-check_close("invalid steps are ignored, best mode taken", min_ade(fake, torch.zeros(1, 3, 2),
-            torch.tensor([[True, True, False]])), torch.zeros(1))
+check_close("invalid steps are ignored, best mode taken", got_fake, torch.zeros(1))
 print("min_ade OK")
 
 # %% [markdown]
