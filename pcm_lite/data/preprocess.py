@@ -253,7 +253,9 @@ def _write_index(out: Path, entries: list[dict], cfg: FeatureConfig, limits: Rea
              "folders": [str(f) for f in folders], "shards": shards, "samples": int(len(table)),
              "samples_file": samples_file, "num_scenarios": num_scenarios, "scenarios": scenarios,
              "skipped": dict(sorted(skipped.items())), "skipped_files": skipped_files, "listing": listing}
-    atomic_write_text(out / "index.json", json.dumps(index, sort_keys=True, default=str))
+    # "format" first, so that pcm_lite.data.shards.is_cache recognises the file from its first bytes
+    ordered = {"format": FORMAT, **{k: index[k] for k in sorted(index) if k != "format"}}
+    atomic_write_text(out / "index.json", json.dumps(ordered, default=str))
     for p in out.glob("index-*.npy"):  # sample tables of earlier runs
         if p.name != samples_file:
             with contextlib.suppress(OSError):

@@ -245,7 +245,7 @@ def is_cache(folder: str | os.PathLike) -> bool:
         return False
     try:
         with open(p, "rb") as f:
-            return FORMAT.encode() in f.read(4096)
+            return f.read(64).startswith(b'{"format": ' + json.dumps(FORMAT).encode())
     except OSError:
         return False
 
