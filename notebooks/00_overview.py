@@ -253,7 +253,14 @@ display(Image(filename=str(paths.figures_dir() / "bicycle_geometry.png"), width=
 #
 # **Physics as a prior.** Integrate Eq. (1) with Euler steps, $\mathbf{s}_{t+1} = \mathbf{s}_t + \Delta t\,
 # \Phi(\mathbf{s}_t)$, for four "modes", each with a constant yaw rate $\dot\theta$ and acceleration $a$.
-# Whatever the MLP outputs, the result is a drivable path -- that is what the ODE query buys.
+# Whatever the MLP outputs, the rollout is a kinematically feasible path of the bicycle model: the car moves
+# along its heading, turns and speeds up smoothly, never sideways. That is what the ODE query buys. It is not a
+# promise to stay on the road: the rollout sees no map, and PCM's decoder adds a learned residual on top of it
+# (a smooth spline over the 6 s, notebook 05), so a prediction can still leave the drivable area.
+#
+# **Predict, then run.** The "keep lane" mode ($\dot\theta = 0$, $a = 0$) is the *constant-velocity*
+# baseline that notebook 08 compares every model with. (1) How far apart are the end points of "keep lane" and
+# "brake" ($a = -2$ m/s²) after 6 s? (2) Why is constant velocity hard to beat when the road is straight?
 
 # %%
 def bicycle_euler(s0, yaw_rate, accel, dt=0.1, steps=60):
@@ -281,6 +288,18 @@ ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
 ax.set_title("m = 4 bicycle rollouts from s(t_H): candidate queries")
 fig.savefig(FIG_DIR / "00_rollouts.png", dpi=100)
 plt.show()
+for name, r in rollouts.items():
+    print(f"{name:>10}: ends at ({r[-1, 0]:5.1f}, {r[-1, 1]:+5.1f}) m, speed {r[-1, 3]:4.1f} m/s")
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** (1) About 35 m: "keep lane" covers $10 \times 6 = 60$ m; "brake" stops after 5 s (the speed is
+# clipped at 0) having covered $10 \cdot 5 - \frac12 \cdot 2 \cdot 5^2 = 25$ m (Euler: slightly more). Over
+# 6 s small differences in speed become tens of metres along the road, which is why most of the error of a
+# good prediction is *longitudinal*. (2) On a straight road at steady speed constant velocity is exact, and most
+# 6-s futures are close to that: the car keeps its lane and changes speed a little. A learned model must match
+# that and spend its other modes on turns and braking; any wobble in its heading or speed costs it on exactly
+# the samples where the baseline is right. It earns its keep only on turns, junctions and stops (the manoeuvre
+# table of `pcm-lite reproduce`, notebook 09).
 
 # %%
 straight = bicycle_euler(s0, 0.0, 0.0)
