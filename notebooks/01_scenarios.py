@@ -64,6 +64,7 @@ from pcm_lite import paths
 from pcm_lite.config import FeatureConfig
 from pcm_lite.data import dataset, features, scenarionet, synthetic, viz
 from pcm_lite.data.batch import AGENT_FEATURES, MAP_FEATURES, MAP_TYPES
+from pcm_lite.experiments.tables import MANOEUVRE_BINS, heading_change_deg
 from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
@@ -220,11 +221,9 @@ print("allowed globals:", sorted({f"{m}.{n}" for m, n in scenarionet.ALLOWED_GLO
 # | `valid` | (T,) bool | | | `entry_lanes`, `exit_lanes` | list[str] | lane ids |
 # | `length`, `width` | (T,) | m | | | | |
 #
-# The cell below shows the package's `canonicalize` (defined in `pcm_lite.data.canonical`): it adapts a legacy
-# top level, turns every track id into a string, converts each track and map feature, and records the fixes. In
-# the per-track step, every per-step array may come as `(T,)` or `(T, 1)` (positions as `(T, >= 2)`); any other
-# shape, a missing key or a non-finite value at a valid step raises `ScenarioFormatError` naming the file and the
-# key path.
+# Below, the package's `canonicalize` (in `pcm_lite.data.canonical`). A per-step array may come as `(T,)` or
+# `(T, 1)` (positions as `(T, >= 2)`); any other shape, a missing key or a non-finite value at a valid step raises
+# `ScenarioFormatError` naming the file and the key path.
 
 # %%
 show_source(scenarionet.canonicalize)
@@ -385,11 +384,45 @@ for c, s in stats.items():
 lw = [s["lane_width"] for s in stats.values()]
 assert max(lw) - min(lw) > 0.5, "the cities should differ in lane width by more than half a metre"
 
+# %% tags=["hide-input"]
+def extreme(key, pick):  # (city, value) with the smallest (min) or largest (max) statistic
+    city = pick(stats, key=lambda c: stats[c][key])
+    return f"`{city}`", stats[city][key]
+
+
+preset_gap = max(abs(s["lane_width"] - synthetic.CITIES[c].lane_width) for c, s in stats.items())
+display(Markdown("""
+**What you should see** ({} split(s)): {} has the narrowest lanes ({:.2f} m); {} the lowest speeds (mean {:.0f}
+km/h), {} the highest ({:.0f} km/h); {} the curviest lanes ({:.1f} /km), {} the straightest ({:.1f} /km); {}
+the most clutter ({:.0f} polylines per scene), {} the least ({:.0f}). The largest gap between a measured lane
+width and the generator's preset is {:.3f} m: the files carry what the cities were built with.
+""".format(" + ".join(SPLITS), *extreme("lane_width", min), *extreme("speed", min), *extreme("speed", max),
+           *extreme("kappa", max), *extreme("kappa", min), *extreme("clutter", max), *extreme("clutter", min),
+           preset_gap)))
+
 # %% [markdown]
-# What you should see (test splits): `oldtown` has the narrowest lanes (2.9 m), the lowest speeds (mean about
-# 20 km/h), curvy streets (about 11 /km) and the most clutter (about 80 polylines per scene); `boulevard` is
-# fast (mean about 43 km/h) and straight with wide lanes; `riverside` winds (about 15 /km) with little clutter.
-# The measured lane widths match the generator's presets: the files carry what the cities were built with.
+# **Predict, then run.** Models are scored on the *future* of each target: 6 s from $t_H$. In which city does
+# the largest share of those futures turn by more than 45°: `gridtown`, a grid of 90° junctions, or one of the
+# cities with curvy lanes? The next cell measures the heading change between $t_H$ and the end of every target's
+# future (`pcm_lite.experiments.tables.heading_change_deg`; `pcm-lite reproduce` reports errors in the same bins).
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** `riverside`, and by far, though many students pick `gridtown`. A 90° turn needs a junction within
+# reach in 6 s *and* a driver who turns there; most gridtown targets drive straight along an avenue. Riverside's
+# arterial winds, so a car that merely follows its lane turns by tens of degrees in 6 s, and its T-junctions add
+# turns on top. Lane curvature (the table above) predicts the share better than junction geometry. For the
+# zero-shot protocol this matters: a model trained on `gridtown` alone rarely sees a curving future, so testing
+# it on `riverside` asks it to extrapolate.
+
+# %%
+turn_rows = []
+for c in cities:
+    ds_c = dataset.ScenarioDataset([DB[c][s] for s in SPLITS], FeatureConfig(), verbose=False)
+    fut = np.stack([ds_c[i]["target"] for i in range(len(ds_c))])  # (N, 60, 2) in each target's frame
+    fut_mask = np.stack([ds_c[i]["target_mask"] for i in range(len(ds_c))])  # (N, 60)
+    dh = heading_change_deg(fut, fut_mask)  # (N,) degrees
+    turn_rows.append((c, len(ds_c), *(f"{np.mean((dh >= lo) & (dh < hi)):.0%}" for _, lo, hi in MANOEUVRE_BINS)))
+table(["city", "targets", *(label for label, _, _ in MANOEUVRE_BINS)], turn_rows)
 
 # %% [markdown]
 # ## 6. What differs and what stays the same
@@ -495,8 +528,8 @@ print(f"mean speed differs by x{max(speed_means) / min(speed_means):.1f} between
 
 
 # %% [markdown]
-# The slope is close to 1 in every city although the mean speed differs by a factor of about two: the *physics*
-# transfers, the speed distribution does not. That is the bet PCM makes: kinematics goes into the decoder's
+# The slope is close to 1 in every city although the mean speeds differ by the factor printed above: the
+# *physics* transfers, the speed distribution does not. That is the bet PCM makes: kinematics goes into the decoder's
 # queries (notebooks 02, 05); the city-specific parts of the map embedding are pushed out by the intervention
 # (notebook 04). The remaining gap from 1 comes from heading noise and the guessed rear-axle offset.
 
@@ -522,8 +555,7 @@ print(f"mean speed differs by x{max(speed_means) / min(speed_means):.1f} between
 # | $\hat Y$ (future positions $t_{H+1} .. t_{H+60}$) | `sample["target"]` | (60, 2) | m |
 # | valid steps / points | `agents_mask`, `map_mask`, `target_mask` | (A, 21), (P, L), (60,) | bool |
 #
-# The way back is the package's `pcm_lite.data.features.to_world`, shown below; the cell after it cuts a sample
-# with `features.featurize` and draws both frames.
+# The way back is the package's `pcm_lite.data.features.to_world`:
 
 # %%
 show_source(features.to_world)
