@@ -19,9 +19,10 @@
 # PCM does not let a network draw trajectories freely. Each of its $m$ prediction modes is a **neural ODE**: the
 # kinematic bicycle model keeps the geometry of driving (a car moves along its heading), and a small MLP supplies
 # only what the physics cannot know -- how hard the driver turns and accelerates. Whatever the MLP outputs, the
-# result is a drivable path. This notebook builds that decoder query from the bottom up: the vector field, the
-# numerical integrators that turn it into a trajectory (and what their accuracy costs), the $m$ learned modes, and
-# a fit of the learned rows to recorded tracks by backpropagating through the ODE solver.
+# rollout is a kinematically feasible path (it need not stay on the road: the ODE sees no map). This notebook
+# builds that decoder query from the bottom up: the vector field, the numerical integrators that turn it into a
+# trajectory (and what their accuracy costs), the $m$ learned modes, and a fit of the learned rows to recorded
+# tracks by backpropagating through the ODE solver.
 #
 # **Learning goals**
 # - write the bicycle model of Eq. (1) as a vector field $\Phi(\mathbf{s})$ on the state $(x, y, \theta, v)$;
@@ -51,7 +52,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from IPython.display import Image, display
+from IPython.display import Image, Markdown, display
 from torchdiffeq import odeint
 
 from pcm_lite import paths
@@ -712,21 +713,38 @@ if SOURCE == "control_law":  # a known law: compare the winner mode's (yaw rate,
 print(f"loss {losses[0]:.3f} -> {tail:.4f} m^2 ({SOURCE} tracks)")
 
 
-# %% [markdown]
-# **What you should see.** With the defaults (64 recorded tracks of the bundled city `boulevard`) the best-of-6
-# RMSE falls from about 3.2 m to about 1.0 m within 100 steps, most of it in the first 40. The best moving track
-# is a turn that one mode (here mode 5) has learned to drive; straight tracks are shared by the modes that go
-# straight at different speeds; the worst tracks are cars whose speed profile no mode matches -- from
-# $(0, 0, 0, v)$ the field sees only the state, not the road or the traffic, so it cannot know *why* a car
-# accelerates. Look at `tracks won by each mode`: some modes win no track at all and so never receive a gradient
-# (they keep their initial arc). That is the price of winner-takes-all, discussed in notebook 06; in PCM the
-# rollouts are only the *queries*, and the causal attention decoder (notebook 05) corrects them with the scene
-# context.
-#
-# With `DATA_SOURCE = "control_law"` (or when no database is found) the tracks come from a known driver: the RMSE
-# falls from about 1.9 m to about 0.24 m and the learned rows follow the hidden law along the data (correlation
-# ≈ 0.93 for the yaw rate and ≈ 0.99 for the acceleration): the network recovers how the driver steers from
-# positions alone. `DATA_DIR` points the same cell at any ScenarioNet database (e.g. your own, notebook 10).
+# %% tags=["hide-input"]
+rmse = [math.sqrt(v) for v in losses]  # best-of-m RMSE per Adam step (m)
+early = min(40, len(rmse)) - 1
+wins = torch.bincount(winner, minlength=FIT_MODES)
+origin = (f"recorded tracks of `{Path(where).parent.name}`" if SOURCE == "recorded"
+          else "tracks of the known driver")
+n_idle = int((wins == 0).sum())
+idle = (f"{n_idle} of {FIT_MODES} modes win no track and so never receive a gradient (they keep their initial arc)."
+        if n_idle else "every mode wins a track here; a mode that won none would never receive a gradient.")
+text = f"""
+**What you should see.** Here ({len(tgt)} {origin}) the best-of-{FIT_MODES} RMSE falls from {rmse[0]:.1f} m to
+{float(final_err.mean().sqrt()):.2f} m in {FIT_ITERS} steps ({rmse[early]:.2f} m after {early + 1}). The best
+moving track is fitted by mode {int(winner[show[0]])}; straight tracks are shared by the modes that go straight at
+different speeds; the worst tracks are cars whose speed profile no mode matches -- from $(0, 0, 0, v)$ the field
+sees only the state, not the road or the traffic, so it cannot know *why* a car accelerates. `tracks won by each
+mode`: {idle} That is the price of winner-takes-all, discussed in notebook 06; in PCM the rollouts are only the
+*queries*, and the causal attention decoder (notebook 05) corrects them with the scene context.
+"""
+if SOURCE == "control_law":
+    text += f"""
+The tracks come from a known driver, and the learned rows follow the hidden law along the data (correlation
+{r_yaw:.2f} for the yaw rate and {r_acc:.2f} for the acceleration): the network recovers how the driver steers
+from positions alone.
+"""
+else:
+    text += """
+With `DATA_SOURCE = "control_law"` the tracks come from a known driver instead; the cell above then also prints
+how closely the learned rows follow the hidden law (the correlation of yaw rate and acceleration along the data):
+the network recovers how the driver steers from positions alone.
+"""
+display(Markdown(text + "\n`DATA_DIR` points the same cell at any ScenarioNet database (e.g. your own, "
+                 "notebook 10)."))
 
 # %% [markdown]
 # ## 7. Exercises
