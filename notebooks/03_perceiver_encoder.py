@@ -59,6 +59,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 import torch.nn.functional as F
+from IPython.display import Markdown, display
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -422,7 +423,7 @@ plt.show()
 
 # %% tags=["instructor"]
 # **Answer.** Much less than 5×: only the one cross-attention layer sees the tokens, and its cost is linear in
-# $N$; the two latent self-attention layers do not depend on $N$ at all (the run gives an exponent of about 0.4).
+# $N$; the two latent self-attention layers do not depend on $N$ at all (the printed growth exponent is well below 1).
 # And no: with 192 latents the Perceiver costs *more* than full self-attention below about 200 tokens — latents
 # pay off only when there are more tokens than latents.
 
@@ -530,18 +531,31 @@ fig.savefig(FIG_DIR / "03_cost.png", dpi=100)
 plt.show()
 
 
+# %% tags=["hide-input"]
+big = cost[f"Perceiver, {COST_LATENTS[-1]} latents"]
+dearer = [n for n, b, f in zip(N, big["gflop"], full["gflop"]) if b > f]  # token counts where latents cost more
+if dearer:
+    crossing = (f"with {COST_LATENTS[-1]} latents the Perceiver costs *more* than full self-attention up to "
+                f"$N = {int(max(dearer))}$ of the measured token counts")
+else:
+    crossing = f"with {COST_LATENTS[-1]} latents the Perceiver is cheaper at every measured $N$"
+display(Markdown(rf"""
+**What this run measured** (FLOPs are exact counts, times one noisy run; $d = {mcfg.d}$). At $N = {int(N[-1])}$
+tokens full self-attention needs {1e3 * full['gflop'][-1]:.1f} MFLOP per sample, the Perceiver with
+{COST_LATENTS[0]} latents {1e3 * perc['gflop'][-1]:.1f} MFLOP ({full['gflop'][-1] / perc['gflop'][-1]:.1f}×
+fewer) and with {COST_LATENTS[-1]} latents {1e3 * big['gflop'][-1]:.1f} MFLOP. From $N = {int(N[0])}$ to
+${int(N[-1])}$ the full model's FLOPs grow with exponent {slope(full['gflop']):.2f}, not yet 2: at this width the
+projections and feed-forward layers (linear in $N$) are still a large share, and the $N^2 d$ term takes over as
+$N$ grows. The Perceiver's grow with exponent {slope(perc['gflop']):.2f}: its latent self-attention does not
+depend on $N$ at all. Note the crossing: {crossing} -- latents pay off only when there are more tokens than
+latents. Wall times ({n_threads} thread(s), median of {repeats} calls) follow the same order: at
+$N = {int(N[-1])}$, {full['ms'][-1]:.1f} ms for full self-attention against {perc['ms'][-1]:.1f} ms for
+{COST_LATENTS[0]} latents; on another machine they differ, the order should not.
+"""))
+
 # %% [markdown]
-# **What the run above shows** (default parameters, $d = 64$; FLOPs are exact counts, times are one noisy run).
-# At $N = 400$ tokens full self-attention needs 201.5 MFLOP per sample, the Perceiver with 32 latents 16.1 MFLOP
-# (12.5× fewer) and with 192 latents 79.7 MFLOP. From $N = 80$ to $400$ the full model's FLOPs grow with exponent
-# 1.42, not yet 2: at $d = 64$ the projections and feed-forward layers (linear in $N$) are still a large share; the
-# $N^2 d$ term takes over as $N$ grows. The Perceiver's grow with exponent 0.42: its latent self-attention does not
-# depend on $N$ at all. Note the crossing: with 192 latents (`pcm_lite`'s paper-scale preset; the paper gives no
-# number) the Perceiver costs *more* than full
-# self-attention below about 200 tokens — latents pay off only when there are more tokens than latents; the
-# paper-scale preset's $32 + 384 = 416$ tokens (the paper's 384 polylines, our 32 agents) are past that point. Wall times follow the same order (in our run, 1 thread on a machine
-# shared with other jobs: 17.6 ms for full self-attention against 2.7 ms for 32 latents at $N = 400$); yours will
-# differ, the order should not.
+# The paper-scale preset has $32 + 384 = 416$ tokens (the paper's 384 polylines, `pcm_lite`'s 32 agents) and
+# 192 latents (`pcm_lite`'s choice; the paper gives no number): past the crossing.
 
 # %% [markdown]
 # ## 5. Masks: padded tokens must not matter
@@ -733,7 +747,7 @@ print("attention_macs matches FlopCounterMode; ratio ok")
 #   mean 0 and variance 1 over its dims).
 # - **Perceiver** (`PerceiverEncoder`, $g_{\theta_1}$): learned latents read the tokens once (cross-attention), then
 #   attend to each other twice; $\mathbf{C}$ has a fixed size and the cost grows linearly in the number of tokens
-#   (measured above: at 400 tokens and $d = 64$, 16.1 MFLOP with 32 latents against 201.5 MFLOP for full self-attention).
+#   (section 4's measurement gives the FLOPs against full self-attention).
 # - **Masks**: padded tokens are zeroed before any layer and removed from attention; empty scenes get a finite context.
 #
 # **Next.** Notebook 04 splits $\mathbf{Z}_M$ into $\mathbf{Z}_M^+$ and $\mathbf{Z}_M^-$ and intervenes on the latter before
