@@ -49,6 +49,7 @@ import math
 import matplotlib.pyplot as plt
 import torch
 import torch.nn.functional as F
+from IPython.display import Markdown, display
 from matplotlib.patches import Ellipse
 from torch import nn
 from torch.distributions import MultivariateNormal
@@ -204,6 +205,17 @@ plt.show()
 # 2. **winner-takes-all** (`gmm_loss`), modes starting near the constant-velocity line with a random offset of
 #    about 1 m;
 # 3. **winner-takes-all with a badly placed mode**: mode 1 starts as a parked car (all means at the origin).
+#
+# **Predict, then run.** (1) With *averaging*, where do the two modes end after 6 s: one on each road, or
+# somewhere else? (2) In the third run mode 1 sits at the origin, far from every car. Will winner-takes-all move
+# it towards the cars?
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** (1) Both on the *mean* path, between the roads: the averaged NLL treats every mode alike, and the
+# mean that minimises a Gaussian NLL over all samples is their average, so both modes land where no car drives
+# (with a wide $\sigma_y$ to cover both roads). (2) Never. The regression loss reaches only the winner; a mode
+# that is nowhere near any car never wins, gets no gradient on its means and stays put -- a *dead* mode. Only its
+# logit learns (to be unlikely). This is why the modes must start spread out (notebook 02's fan of arcs).
 
 # %%
 def toy_junction(n, p_left, g):
@@ -317,17 +329,20 @@ print(f"averaging: both modes end near y = {mean_end_y:.1f} m (nobody drives the
       f"{float(wta_end[:, 1].min()):.1f} and {float(wta_end[:, 1].max()):+.1f} m, "
       f"p(left) = {float(p_left_mode):.2f}")
 
-# %% [markdown]
-# **What you should see.** *Averaging* pulls both modes onto the mean path (they lie on top of each other and end
-# near $y \approx 18$ m after 6 s, between the two roads) with a large $\sigma_y$ to cover both: a prediction no car
-# follows. With *winner-takes-all* each sample trains only the mode nearest to it, so the modes specialise: one ends
-# about 37 m left, one about 37 m right, and the logits learn the frequencies, $p \approx 0.74 / 0.26$ (this sample
-# of 256 cars has 74 % left turns; `TOY_P_LEFT` = 0.7 is the probability). The third run shows the
-# price: a mode that starts where it never wins gets **no gradient at all** and stays where it was (a *dead* mode,
-# the mode-collapse problem of WTA), while the other mode averages the two roads. That is why
-# `pcm_lite.model.neural_ode.NeuralODE` initialises its $m$ rollouts as a fan of arcs (notebook 02), and why notebook 02's
-# fit had modes that won no track. (The full mixture likelihood, $-\log\sum_i p_i\,\mathcal{N}_i$, would give every
-# mode a soft share of the gradient; UniTraj and the paper use the hard winner.)
+# %% tags=["hide-input"]
+display(Markdown(rf"""
+**What you should see.** *Averaging* pulls both modes onto the mean path (they lie on top of each other and end
+near $y \approx {float(avg_end[:, 1].mean()):.0f}$ m after 6 s, between the two roads) with a large $\sigma_y$ to
+cover both: a prediction no car follows. With *winner-takes-all* each sample trains only the mode nearest to it,
+so the modes specialise: one ends {float(wta_end[:, 1].max()):.0f} m left, one {-float(wta_end[:, 1].min()):.0f} m
+right, and the logits learn the frequencies, $p \approx {float(p_left_mode):.2f} / {1 - float(p_left_mode):.2f}$
+(this sample of {TOY_N} cars has {share_left:.0%} left turns; `TOY_P_LEFT` = {TOY_P_LEFT} is the probability).
+The third run shows the price: a mode that starts where it never wins gets **no gradient at all** and stays where
+it was (a *dead* mode, the mode-collapse problem of WTA), while the other mode averages the two roads. That is
+why `pcm_lite.model.neural_ode.NeuralODE` initialises its $m$ rollouts as a fan of arcs (notebook 02), and why
+notebook 02's fit had modes that won no track. (The full mixture likelihood, $-\log\sum_i p_i\,\mathcal{{N}}_i$,
+would give every mode a soft share of the gradient; UniTraj and the paper use the hard winner.)
+"""))
 
 # %% [markdown]
 # ## 3. Mode classification: cross-entropy on raw logits
@@ -417,6 +432,16 @@ for d, log_s, rho, what in cases:
 # means are exactly right. Only $\log\sigma_x, \log\sigma_y, \rho$ (per step) are learned, with Adam at
 # learning rate 0.1, starting from $\sigma = 1$ m and $\rho = 0.1$. Three versions: no clip, only $\rho$
 # clipped, both clipped (the package).
+#
+# **Predict, then run.** The mode's means are exactly right, so the "wrong" term $d^2/\sigma^2$ is 0. With only
+# $\rho$ clipped, what will the loss do as Adam trains $\log\sigma$ -- settle at a minimum, or something else?
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** It falls without bound. With $d = 0$ the NLL is $\log\sigma_x + \log\sigma_y + \dots$, whose
+# gradient never vanishes: every step lowers $\log\sigma$ by about the learning rate (Adam's step size), so the
+# loss falls linearly, forever. In a batch such a sample would dominate the mean and drag the $\sigma$ head of
+# the whole network with it. A mode that is slightly wrong fares the opposite way: $d^2/\sigma^2$ and its
+# gradient explode as $\sigma$ shrinks. The clip of $\log\sigma$ gives the loss a floor.
 
 # %%
 def fit_parked(fn, steps=150):
@@ -474,13 +499,16 @@ assert all(math.isfinite(v) for v in table[3][2:]) and not math.isfinite(table[3
 print(f"floor of the clipped loss for 60 steps: {floor:.1f}; reached: {both[-1]:.1f}")
 
 
-# %% [markdown]
-# **What you should see.** Without any clip, $\rho$ crosses 1 after about ten steps and the loss is NaN -- one such
-# sample in a batch turns every weight into NaN. With only $\rho$ clipped, the loss of one parked car falls
-# linearly without bound (far below $-1000$) as $\log\sigma$ marches to $-\infty$: in a real batch this sample would
-# dominate the mean and drag the network's $\sigma$ head with it until $e^{\log\sigma}$ underflows. With both clips the
-# loss stops at the floor $60 \times (-3.36) = -201.7$. One caveat of `clamp`: its gradient is 0 outside the range,
-# so an output that is pushed beyond the clip stops receiving a gradient through $\sigma$ (the mean still learns).
+# %% tags=["hide-input"]
+display(Markdown(rf"""
+**What you should see.** Without any clip the loss is NaN after {len(no_clip)} steps ($\rho$ crosses 1) -- one
+such sample in a batch turns every weight into NaN. With only $\rho$ clipped, the loss of one parked car falls
+linearly without bound (to {rho_only[-1]:.0f} after {len(rho_only)} steps) as $\log\sigma$ marches to
+$-\infty$: in a real batch this sample would dominate the mean and drag the network's $\sigma$ head with it
+until $e^{{\log\sigma}}$ underflows. With both clips the loss stops at the floor
+$60 \times ({floor / 60:.2f}) = {floor:.1f}$. One caveat of `clamp`: its gradient is 0 outside the range, so an
+output that is pushed beyond the clip stops receiving a gradient through $\sigma$ (the mean still learns).
+"""))
 
 # %% [markdown]
 # ## 5. The overall objective (Eq. 5-7)
@@ -579,13 +607,18 @@ assert abs(wta_m["brier_minFDE"] - wta_m["minFDE6"] - expected) < 0.05, (
 print(f"minFDE: WTA {wta_m['minFDE6']:.2f} m vs averaging {avg_m['minFDE6']:.2f} m")
 
 
-# %% [markdown]
-# **What you should see.** Winner-takes-all has by far the lowest errors (minADE ≈ 0.7 m, minFDE ≈ 1.5 m: the
-# spread of speeds and turn rates in the toy data; about a fifth of the cars are still missed by more than 2 m),
-# while averaging and the dead mode miss every car by about 28 m at 6 s. Brier-minFDE adds
-# $\mathbb{E}[(1-p)^2] = 0.74 \cdot 0.26^2 + 0.26 \cdot 0.74^2 \approx 0.19$ to WTA's minFDE: with calibrated
-# $p \approx 0.74 / 0.26$ that is the least the data allow -- the penalty rewards probabilities that are right, not
-# ones that are sharp. (Averaging's brier penalty is $(1 - 0.5)^2 = 0.25$: its logits never learned.)
+# %% tags=["hide-input"]
+pl = float(p_left_mode)
+display(Markdown(rf"""
+**What you should see.** Winner-takes-all has by far the lowest errors (minADE {wta_m['minADE6']:.1f} m,
+minFDE {wta_m['minFDE6']:.1f} m: the spread of speeds and turn rates in the toy data; a share of
+{wta_m['miss_rate']:.0%} of the cars is still missed by more than 2 m), while averaging and the dead mode miss the
+cars by {avg_m['minFDE6']:.0f} m (averaging) and {dead_m['minFDE6']:.0f} m (dead mode) at 6 s. Brier-minFDE adds
+$\mathbb{{E}}[(1-p)^2] = {pl:.2f} \cdot {1 - pl:.2f}^2 + {1 - pl:.2f} \cdot {pl:.2f}^2 \approx
+{pl * (1 - pl) ** 2 + (1 - pl) * pl ** 2:.2f}$ to WTA's minFDE: with calibrated $p$ that is the least the data
+allow -- the penalty rewards probabilities that are right, not ones that are sharp. (Averaging's brier penalty is
+$(1 - 0.5)^2 = 0.25$: its logits never learned.)
+"""))
 
 # %% [markdown]
 # ## 7. Exercises
