@@ -137,12 +137,17 @@ for name, m in models.items():
 assert totals["paper"] > 10 * totals["lite"], "the paper's model is more than ten times larger"
 del models  # the paper-sized model is not needed below
 
-# %% [markdown]
-# The lite model has about 0.3 M parameters, the paper's about 10 M -- some 33 times more, most of it in the 8
-# decoder layers of width 240. Wayformer-lite has learned queries instead of ODE rollouts and no intervention
-# branch; the ODE MLPs themselves are small (28 k parameters at lite size). What makes PCM slower to train is
-# not its size but the 12 RK4 steps of 0.5 s (49 evaluations of the ODE MLPs, cubic outputs every 0.1 s) it takes
-# for every rollout, forward and back.
+# %% tags=["hide-input"]
+share = parts["paper"]["decoder"] / totals["paper"]
+display(Markdown(f"""
+The lite model has {totals['lite'] / 1e6:.1f} M parameters, the paper's {totals['paper'] / 1e6:.1f} M --
+{totals['paper'] / totals['lite']:.0f} times more, {share:.0%} of it in the decoder ({cfg_paper.model.dec_layers}
+layers of width {cfg_paper.model.d}). Wayformer-lite has learned queries instead of ODE rollouts and no
+intervention branch; the ODE MLPs themselves are small ({parts['lite']['  of which ODE MLPs'] / 1e3:.0f} k
+parameters at lite size). What makes PCM slower to train is not its size but the ODE solve of every rollout,
+forward and back (the lite preset: RK4 steps of 0.5 s, outputs every 0.1 s).
+"""))
+
 
 # %% [markdown]
 # ## 2. The data: one source city, split by scenario
@@ -168,8 +173,7 @@ display(Markdown("| skip reason | meaning |\n| --- | --- |\n"
 # For a classroom run we keep the first `TRAIN_SCENARIOS` scenarios (sorted by id) of the source split. The
 # trainer holds out `VAL_FRACTION` of the **scenarios** -- not of the samples -- for validation:
 # `split_by_scenario` takes the scenarios with the smallest hash of their id (dataset, city and scenario id), so
-# no scene is seen on both sides and every method and seed shares the split. The cell below shows the package's
-# `pcm_lite.training.loop.split_by_scenario`; the cells after it apply it to our subset and check the split.
+# no scene is seen on both sides and every method and seed shares the split:
 
 # %%
 show_source(split_by_scenario)
@@ -321,9 +325,7 @@ plt.show()
 # row per step) and `history.json` (one row per epoch). It accepts folders or a ready dataset, here our subset.
 # Decisions the paper leaves open (documented in the module): the data order of epoch $e$ is a permutation
 # seeded by a hash of `(seed, e)`, and torch's generator (the intervention noise) is re-seeded from `(seed, e)`
-# at every epoch -- that is what makes a resumed run replay the same epochs. The cell below shows the package's
-# `pcm_lite.training.loop.epoch_batches`; the one after it calls it twice for the same epoch and once for the
-# next:
+# at every epoch -- that is what makes a resumed run replay the same epochs:
 
 # %%
 show_source(epoch_batches)
@@ -335,6 +337,22 @@ print(f"epoch 1: {order_1}\nepoch 2: {order_2}")
 assert epoch_batches(list(range(10)), 4, SEED, epoch=1) == order_1, "the same (seed, epoch) gives the same batches"
 assert sorted(sum(order_1, [])) == list(range(10)), "every index once per epoch"
 
+# %% [markdown]
+# **Predict, then run.** (1) `best.pt` is the epoch with the lowest *validation brier-minFDE*. Why not the epoch
+# with the lowest training loss, and which of the three epochs do you expect it to be here? (2) Had we set
+# $\lambda = 0$ (no $\mathcal{L}_{do}$ term), would the validation curves of this short run look different?
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** (1) The training loss is measured on the samples the model is fitted to and includes the
+# intervened branch and $\mathcal{L}_{do}$; it says nothing about scenes the model has not seen. Validation
+# brier-minFDE is computed on held-out *scenarios* (no scene on both sides) and scores what the evaluation
+# scores: the best mode's end point and the probability given to it. With a OneCycle schedule over three epochs
+# the weights still improve in the last, annealed epoch, so expect the last one -- but with a few dozen validation
+# samples an earlier epoch can win by noise; that is exactly the case `best.pt` is for. (2) Hardly: the GMM
+# terms are in the thousands (the NLL is summed over 60 steps) while $\mathcal{L}_{do}$ starts at exactly 0 and
+# stays small next to them, so its gradient barely moves the weights in a run this short; the intervened branch trains through its
+# own GMM loss either way. What $\lambda$ does with real training budgets is notebook 09's sweep.
+
 # %%
 res = train(cfg, train_set, out_dir=RUN_DIR, model_name="pcm", threads=THREADS, progress=True)
 print(f"\n{res['steps']} steps in {res['epochs']} epochs on {res['n_train']} samples "
@@ -344,14 +362,21 @@ print(f"best epoch {best['epoch']}: validation minADE6 {best['val_minADE6']:.2f}
       f"{best['val_minFDE6']:.2f} m, brier-minFDE {best['val_brier_minFDE']:.2f}, "
       f"miss rate {best['val_miss_rate']:.2f}")
 
-# %% [markdown]
-# **What you should see** (default parameters: 3 epochs of 5 steps, a few seconds per epoch): the progress bar
-# shows the loss, the learning rate and the samples per second; after each epoch one line with the training loss
-# and the validation metrics. In our run the mean training loss fell from 2171 (epoch 1) to 412 and 236, the
-# validation brier-minFDE from 7.81 to 4.62 and 4.52, minFDE6 from 7.1 m to 3.9 m and 3.8 m; `best.pt` is therefore
-# epoch 3. With 33 validation samples from two scenes the small last step is within the noise.
-# This is a model trained for seconds on 72 samples: it has learned the scale of the motion, not the roads;
-# notebook 08 compares it with constant velocity. `FULL = True` or `pcm-lite reproduce` train longer.
+# %% tags=["hide-input"]
+def per_epoch(key, fmt):  # one metric over the epochs, "a -> b -> c"
+    return " → ".join(format(h[key], fmt) for h in res["history"])
+
+
+display(Markdown(f"""
+**What you should see** ({res['epochs']} epochs of {res['steps'] // res['epochs']} steps): the progress bar shows
+the loss, the learning rate and the samples per second; after each epoch one line with the training loss and the
+validation metrics. Here the mean training loss per epoch went {per_epoch('train_loss', '.0f')}, the validation
+brier-minFDE {per_epoch('val_brier_minFDE', '.2f')} and minFDE6 {per_epoch('val_minFDE6', '.1f')} m; `best.pt`
+is epoch {best['epoch']}, the one with the lowest validation brier-minFDE. With {res['n_val']} validation samples
+from {len(val_scenarios)} scenes, a step of a few tenths between epochs is within the noise. This is a model
+trained for seconds on {res['n_train']} samples: it has learned the scale of the motion, not the roads; notebook
+08 compares it with constant velocity. `FULL = True` or `pcm-lite reproduce` train longer.
+"""))
 
 # %% tags=["hide-input"]
 with open(RUN_DIR / "train_log.csv") as f:
@@ -431,9 +456,8 @@ except Exception as err:  # torch raises pickle.UnpicklingError
 
 # %% [markdown]
 # `load_checkpoint` does the safe load, rebuilds the model from the stored config and puts it in eval mode (only
-# the original branch runs at test time); the cell below shows the package's
-# `pcm_lite.model.checkpoint.load_checkpoint`. As a check, the best checkpoint must give back, on the validation
-# samples, exactly the score the trainer recorded for its epoch (the cell after it):
+# the original branch runs at test time). As a check, the best checkpoint must give back, on the validation
+# samples, exactly the score the trainer recorded for its epoch:
 
 # %%
 show_source(load_checkpoint)
@@ -482,11 +506,11 @@ print("resume is exact")
 
 # %% [markdown] tags=["instructor"]
 # **Instructor note** (dropped from the student version). The point of Section 4 is the *mechanics* (what a step
-# does, what the progress bar and the curves show, what a checkpoint holds), not the numbers: 15 steps on 60 samples
-# cannot teach roads. If the class has 10 minutes, run it with `-p FULL True` (papermill) before the lesson and
-# show the curves of that run. If a student's run is much slower than ~3 s per epoch, check `THREADS`: on a busy
-# 2-core machine, 2 torch threads can be 10-40x slower than 1 for this model (OpenMP threads spin on each
-# other).
+# does, what the progress bar and the curves show, what a checkpoint holds), not the numbers: a few steps on a
+# few dozen samples cannot teach roads. If the class has 10 minutes, run it with `-p FULL True` (papermill)
+# before the lesson and show the curves of that run. If a student's run is much slower than ~3 s per epoch,
+# check `THREADS`: on a busy 2-core machine, 2 torch threads can be 10-40x slower than 1 for this model (OpenMP
+# threads spin on each other).
 
 # %% [markdown]
 # ## 6. Exercises
@@ -602,8 +626,8 @@ print(f"onecycle_lr OK: peak {max(onecycle_lr(s, 1000, 2e-4) for s in range(1000
 # %% [markdown]
 # ## Summary
 #
-# - `Config` = features + model + train; `lite()` trains on a laptop (0.3 M parameters), `paper()` has the
-#   paper's sizes (10 M). `build_model(name, cfg)` builds PCM or a Table III variant.
+# - `Config` = features + model + train; `lite()` trains on a laptop, `paper()` has the paper's sizes (section 1
+#   prints both parameter counts). `build_model(name, cfg)` builds PCM or a Table III variant.
 # - The training data of the zero-shot protocol come from **one** source city; the validation split is by
 #   scenario, skips are counted in the dataset report.
 # - One step = forward (two branches in training mode) -> Eq. (7) -> backward -> clip to norm 5 -> AdamW ->
