@@ -257,10 +257,10 @@ def test_exercise_names_and_leaks():
     names = [course.exercise_name(nb.cells[i].source) for i, _ in course.exercise_pairs(nb)]
     assert names == ["double", "total"], names
     assert course.leak_problems(nb) == []
-    nb.cells.insert(3, code("print(N + 1)\nreturn_value = 2 * x  # shown before the exercise"))
-    nb.cells[6].source = (
-        "def double(x):\n    ### BEGIN SOLUTION\n    return_value = 2 * x\n    return return_value\n"
-        "    ### END SOLUTION"
+    nb.cells.insert(3, code("print(N + 1)\ndoubled_value_of_x = 2 * x  # shown before the exercise"))
+    nb.cells[6].source = (  # a line of >= MIN_LEAK_CHARS characters (whitespace removed)
+        "def double(x):\n    ### BEGIN SOLUTION\n    doubled_value_of_x = 2 * x\n"
+        "    return doubled_value_of_x\n    ### END SOLUTION"
     )
     assert any("already stands in cell 3" in p for p in course.leak_problems(nb))
 
@@ -368,6 +368,16 @@ def _mutate(cells, i, **kw):
                 ("pasted", "#pcm_lite:physics.kinematics.bicycle_field\ndef bicycle_field(): ..."),
             ]
         ],
+        *[
+            ("numbers", good_cells([md(text)]))
+            for text in [
+                "In our run the loss fell from 2171 to 236, minFDE6 from 7.1 m to 3.8 m.",
+                "**What the run above shows**: 201.5 MFLOP against 16.1 MFLOP.",
+                "**What we measured** (your printout differs): a cosine of 0.98.",
+                "The mean is about 0.74 (your printout has the numbers of your run).",
+                "p = 0.26.\n\nOur runs were on a busy machine.",  # anywhere in the same cell
+            ]
+        ],
     ],
 )
 def test_each_hygiene_problem_is_found(tmp_path, check, cells):
@@ -389,6 +399,22 @@ def test_outputs_kernel_size_and_validity_are_found(tmp_path):
     broken = tmp_path / "99_broken.ipynb"
     broken.write_text("{not json")
     assert course.hygiene_problems(broken)["valid"]
+
+
+def test_run_numbers_may_be_formatted_in_code_or_stated_without_a_run_phrase():
+    ok = new_notebook(
+        [
+            md("The lane is 2.9 m wide (the preset); the paper reports 1.25 m."),  # a number, no run phrase
+            md("In our run the loss falls; your printout has the numbers."),  # a run phrase, no decimal
+            md("Version 2.1.0 of torch; v1.2 of the spec (what we measured: nothing)."),  # no decimal number
+            code('display(Markdown(f"In our run the loss fell to {x:.2f}, ~4.52"))', tags=["hide-input"]),
+            code("# what we measured: 0.98", tags=["instructor"]),  # code cells are never checked
+        ]
+    )
+    assert course.run_number_problems(ok) == []
+    bad = new_notebook([md("ok"), md("What the run shows: 3.456 and 3.466.")])
+    probs = course.run_number_problems(bad)
+    assert len(probs) == 1 and probs[0].startswith("cell 1:") and "3.456" in probs[0], probs
 
 
 def test_network_check_ignores_comments_and_markdown():

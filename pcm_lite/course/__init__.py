@@ -7,7 +7,7 @@ notebook 00 introduces these tools. One module per job:
 * :mod:`~pcm_lite.course.catalog`     -- the course map :data:`COURSE`, notebook locations, time budgets;
 * :mod:`~pcm_lite.course.notebook_io` -- load / strip / save, tags, :func:`pair_problems` (the jupytext pair);
 * :mod:`~pcm_lite.course.hygiene`     -- the parameters cell and :func:`hygiene_problems` (tags, exercises,
-  title, network, private ``pcm_lite`` names, ...);
+  title, network, private ``pcm_lite`` names, answers before their exercise, a run's numbers in prose, ...);
 * :mod:`~pcm_lite.course.student`     -- the student version and nbgrader metadata;
 * :mod:`~pcm_lite.course.shortcuts`   -- the package-calling shortcut of every exercise (checks refuse it);
 * :mod:`~pcm_lite.course.grading`     -- :func:`verify_exercises`, :func:`grade` (the instructor's checks
@@ -58,6 +58,7 @@ from pcm_lite.course.hygiene import (
     parse_value,
     pasted_source_problems,
     private_name_problems,
+    run_number_problems,
     solution_problems,
 )
 from pcm_lite.course.notebook_io import (
@@ -148,6 +149,7 @@ __all__ = [
     "parse_value",
     "pasted_source_problems",
     "private_name_problems",
+    "run_number_problems",
     "solution_problems",
     # student
     "BEGIN_HIDDEN",

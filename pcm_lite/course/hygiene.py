@@ -1,4 +1,5 @@
-"""Notebook hygiene: the parameters cell, exercises, tags, title, network use, private package names.
+"""Notebook hygiene: the parameters cell, exercises, tags, title, network use, private package names, answers
+that stand before their exercise, a run's numbers in static prose.
 
 :func:`hygiene_problems` runs every check on one ``.ipynb`` and returns ``{check: [problems]}``;
 ``tests/test_notebooks.py`` and ``pcm-lite course check`` report them. The conventions themselves are in
@@ -52,9 +53,20 @@ CHECKS: tuple[str, ...] = (
     "private",
     "pasted",
     "leaks",
+    "numbers",
 )
 #: solution lines shorter than this (whitespace removed) may repeat earlier code by chance (``return out``)
 MIN_LEAK_CHARS = 20
+#: Phrases by which static prose presents a number as a result of the notebook's own run ("in our run the
+#: loss fell to 4.52"). Such a number goes stale the moment the code, the data or the seed changes: compute
+#: it in the run and format it into the text (a ``hide-input`` code cell that shows ``Markdown(f"...")``).
+RUN_PHRASE_RE = re.compile(
+    r"\b(?:in\s+)?our\s+(?:own\s+)?runs?\b|\b(?:what\s+)?we\s+measured\b|\bthe\s+run\s+(?:above\s+)?shows\b"
+    r"|\byour\s+printout\b",
+    re.IGNORECASE,
+)
+#: A decimal number (``4.52``, ``0.98``), not part of a version or a dotted name (``2.1.0``, ``v1.2``).
+DECIMAL_RE = re.compile(r"(?<![\w.])\d+\.\d+(?!\w|\.\d)")
 _NETWORK_NAMES = {"urllib", "urllib2", "urllib3", "requests", "httpx", "http", "socket", "ftplib", "aiohttp"}
 _SHELL_NETWORK_RE = re.compile(r"^\s*[!%]+\s*(pip|conda|mamba|wget|curl|git\s+clone|apt)", re.MULTILINE)
 
@@ -353,6 +365,29 @@ def leak_problems(nb: NotebookNode, number: str = "") -> list[str]:
     return found
 
 
+def run_number_problems(nb: NotebookNode) -> list[str]:
+    """Markdown cells that quote a decimal number as a result of the notebook's own run.
+
+    A cell is reported when it holds a phrase of :data:`RUN_PHRASE_RE` ("in our run", "we measured", "the run
+    above shows", "your printout", ...) and a decimal number (:data:`DECIMAL_RE`) anywhere in it. Numbers that
+    are not run outputs (presets, the paper's results) are fine without such a phrase; a run's numbers belong
+    in a code cell that formats them into the text (``display(Markdown(f"..."))``), which is never checked.
+    """
+    found = []
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type != "markdown":
+            continue
+        phrases = [m.group(0) for m in RUN_PHRASE_RE.finditer(cell.source)]
+        numbers = DECIMAL_RE.findall(cell.source)
+        if phrases and numbers:
+            found.append(
+                f"cell {i}: {phrases[0]!r} next to {', '.join(numbers[:4])}"
+                f"{' ...' if len(numbers) > 4 else ''}: a run's numbers must come from the run (format them "
+                "into the text in a hide-input code cell: display(Markdown(f\"...\")))"
+            )
+    return found
+
+
 # ------------------------------------------------------------------------------------------------------------
 # All checks of one notebook
 # ------------------------------------------------------------------------------------------------------------
@@ -367,7 +402,8 @@ def hygiene_problems(path: str | os.PathLike) -> dict[str, list[str]]:
     ``exercises`` (>= 2; delimiters; each followed by a check cell with messages), ``title`` (first cell
     names the goals, prerequisites, paper section and run time), ``ending`` (summary and further reading),
     ``network`` (:func:`network_problems`), ``private`` (:func:`private_name_problems`), ``pasted``
-    (:func:`pasted_source_problems`) and ``leaks`` (:func:`leak_problems`). The keys are :data:`CHECKS`.
+    (:func:`pasted_source_problems`), ``leaks`` (:func:`leak_problems`) and ``numbers`` (a run's numbers in
+    static markdown, :func:`run_number_problems`). The keys are :data:`CHECKS`.
     """
     path = Path(path)
     out: dict[str, list[str]] = {k: [] for k in CHECKS}
@@ -452,5 +488,6 @@ def hygiene_problems(path: str | os.PathLike) -> dict[str, list[str]]:
     out["private"] = private_name_problems(nb)
     out["pasted"] = pasted_source_problems(nb)
     out["leaks"] = leak_problems(nb, path.name[:2])
+    out["numbers"] = run_number_problems(nb)
     return out
 
