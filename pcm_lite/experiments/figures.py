@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 from pcm_lite.data.batch import AGENT_FEATURES, MAP_FEATURES
-from pcm_lite.data.dataset import ScenarioDataset, collate
+from pcm_lite.data.dataset import collate
+from pcm_lite.data.shards import open_dataset
 from pcm_lite.evaluation.evaluate import make_baseline
 from pcm_lite.model.checkpoint import load_checkpoint
 
@@ -344,7 +345,7 @@ def _pick_scenes(test_sets: dict[str, Path], cfg, n_scenes: int) -> list[dict]:
     the cities in their order until ``n_scenes``, returned grouped by city."""
     ranked: dict[str, list] = {}
     for city, folder in test_sets.items():
-        ds = ScenarioDataset([folder], cfg.features, verbose=False)
+        ds = open_dataset([folder], cfg.features, verbose=False)
         cands = []
         for i in range(len(ds)):
             s = ds[i]

@@ -33,6 +33,7 @@ from pathlib import Path
 
 from pcm_lite import paths
 from pcm_lite.config import Config, get_config
+from pcm_lite.data.shards import is_cache
 from pcm_lite.data.synthetic import make_dataset, make_styled_dataset
 from pcm_lite.data.synthetic.cities import CITIES
 from pcm_lite.data.synthetic.domains import DATASETS, SOURCE, TARGETS
@@ -186,7 +187,8 @@ PLANS = {"quick": quick_plan, "full": full_plan, "tiny": tiny_plan}
 # data
 # ----------------------------------------------------------------------------------------------------------
 def _has_db(folder: Path) -> bool:
-    return (folder / "dataset_summary.pkl").is_file()
+    """A ScenarioNet database (its summary) or a ``pcm-lite preprocess`` cache folder."""
+    return (folder / "dataset_summary.pkl").is_file() or is_cache(folder)
 
 
 def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str, Path]]:
@@ -216,7 +218,7 @@ def prepare_data(plan: Plan, workdir: Path | None = None) -> dict[str, dict[str,
             for split in ("train", "test"):
                 if not _has_db(Path(d[split])):
                     raise FileNotFoundError(f"{d[split]}: not a ScenarioNet database ({name} {split}: no "
-                                            "dataset_summary.pkl)")
+                                            "dataset_summary.pkl) nor a pcm-lite preprocess cache")
             out[name] = {"train": Path(d["train"]), "test": Path(d["test"])}
         return out
     if plan.data != "generate":

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from pcm_lite.config import Config, ModelConfig
-from pcm_lite.data.dataset import ScenarioDataset
+from pcm_lite.data.shards import open_dataset
 from pcm_lite.evaluation.evaluate import evaluate, make_baseline
 from pcm_lite.evaluation.metrics import METRICS
 from pcm_lite.experiments.plans import PHYSICS, Plan
@@ -218,7 +218,7 @@ def warm_cache(plan: Plan, data: dict[str, dict[str, Path]]) -> dict[str, dict[s
     for city, d in data.items():
         counts[city] = {}
         for split in [x for x in ("train", "test") if x in d]:
-            ds = ScenarioDataset([d[split]], cfg.features, verbose=False)
+            ds = open_dataset([d[split]], cfg.features, verbose=False)
             counts[city][split] = {
                 "samples": len(ds),
                 "scenarios": ds.num_scenarios,

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pcm_lite.config import FeatureConfig
-from pcm_lite.data.dataset import ScenarioDataset
+from pcm_lite.data.shards import open_dataset
 from pcm_lite.experiments.tables import heading_change_deg, mean_std
 
 #: histogram bins: |heading change| between t_H and the future's end (degrees), and speed at t_H (m/s)
@@ -55,7 +55,7 @@ def shift_bite(rows: list[dict], target: str, learned: str = "Wayformer-lite",
 
 def future_statistics(folder: Path, cfg: FeatureConfig) -> dict[str, np.ndarray]:
     """``{"heading": (N,) |heading change| in degrees, "speed": (N,) m/s at t_H}`` of a folder's samples."""
-    ds = ScenarioDataset([folder], cfg, verbose=False)
+    ds = open_dataset([folder], cfg, verbose=False)
     if len(ds) == 0:
         return {"heading": np.zeros(0), "speed": np.zeros(0)}
     target = np.stack([ds[i]["target"] for i in range(len(ds))])  # (N, T, 2)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from pcm_lite.config import Config
-from pcm_lite.data.dataset import ScenarioDataset
+from pcm_lite.data.shards import open_dataset
 from pcm_lite.evaluation.evaluate import csv_table, evaluate, markdown_table
 from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS
 
@@ -27,8 +27,9 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def unseen_mean(per_city: dict[str, dict], source: str, metric: str) -> float:
-    """Equal-weight mean over the unseen cities (every city except ``source``) of one metric."""
-    vals = [row[metric] for c, row in per_city.items() if c != source]
+    """Equal-weight mean over the unseen cities (every city except ``source``) of one metric (NaN where a
+    city lacks it)."""
+    vals = [row.get(metric, math.nan) for c, row in per_city.items() if c != source]
     return float(np.mean(vals)) if vals else float("nan")
 
 
@@ -40,14 +41,15 @@ def summarize_method(per_seed: dict[int, dict[str, dict]], source: str) -> dict:
     out = {"unseen": {}, "in_domain": {}, "cities": {c: {} for c in cities}, "gap": {}, "seeds": seeds}
     for m in METRICS:
         un = [unseen_mean(per_seed[s], source, m) for s in seeds]
-        ind = [per_seed[s][source][m] if source in per_seed[s] else float("nan") for s in seeds]
+        ind = [per_seed[s][source].get(m, math.nan) if source in per_seed[s] else math.nan for s in seeds]
         out["unseen"][m] = mean_std(un)
         out["in_domain"][m] = mean_std(ind)
         out["gap"][m] = mean_std(
             [u / i - 1 if i and math.isfinite(i) and i > 0 else float("nan") for u, i in zip(un, ind)]
         )
         for c in cities:
-            out["cities"][c][m] = mean_std([per_seed[s][c][m] for s in seeds if c in per_seed[s]])
+            vals = [per_seed[s][c].get(m, math.nan) for s in seeds if c in per_seed[s]]
+            out["cities"][c][m] = mean_std(vals)
     return out
 
 
@@ -159,7 +161,7 @@ def manoeuvre_rows(predictors: dict[str, list], cfg: Config, test_sets: dict[str
 
     rows = []
     for city, folder in test_sets.items():
-        ds = ScenarioDataset([folder], cfg.features, verbose=False)
+        ds = open_dataset([folder], cfg.features, verbose=False)
         if len(ds) == 0:
             continue
         target = np.stack([ds[i]["target"] for i in range(len(ds))])  # (N, T, 2)

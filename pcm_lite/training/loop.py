@@ -290,7 +290,8 @@ def validate(model: nn.Module, loader, loss_of: Callable | None = None) -> dict[
 
     per, _ = score_loader(model, loader, loss_of=loss_of)
     n = len(per["minFDE6"])
-    out = {k: float(np.mean(v)) if n else float("nan") for k, v in per.items()}
+    # partial metrics (off-road, jerk, ...) are NaN for samples that lack them: mean over those that have one
+    out = {k: float(np.nanmean(v)) if n and np.isfinite(v).any() else float("nan") for k, v in per.items()}
     out["n"] = n
     return out
 
