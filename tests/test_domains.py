@@ -111,3 +111,16 @@ def test_prepare_datasets(tmp_path):
     plan.targets = ["mars"]
     with pytest.raises(ValueError, match="unknown target"):
         prepare_datasets(plan, tmp_path)
+
+
+def test_make_data_dataset_cli(tmp_path, capsys):
+    from pcm_lite.cli.main import main
+
+    db = str(tmp_path / "db")
+    args = ["make-data", "--dataset", "spurious", "--n", "2", "--seed", "4", "--out", db, "--no-progress"]
+    assert main(args) == 0
+    assert "spurious: 2 scenarios" in capsys.readouterr().out
+    assert len(ScenarioDataset([tmp_path / "db"], verbose=False)) > 0
+    both = ["make-data", "--dataset", "map", "--city", "gridtown", "--n", "2", "--out", str(tmp_path)]
+    assert main(both) == 2
+    assert "exclude each other" in capsys.readouterr().err

@@ -4,6 +4,7 @@ Examples::
 
     pcm-lite make-data --city gridtown --n 200 --seed 0 --out /tmp/grid_train
     pcm-lite make-data --city all --n 50 --seed 7 --split test --out /tmp/cities   # /tmp/cities/<city>
+    pcm-lite make-data --dataset recording --n 40 --seed 1001 --split test --out /tmp/rec   # a target dataset
     pcm-lite make-data --sample                                                     # data/sample, exactly
 """
 
@@ -15,7 +16,7 @@ from pathlib import Path
 
 from pcm_lite.cli.common import CLIError, positive_int
 from pcm_lite.data.scenarionet import write_dataset
-from pcm_lite.data.synthetic import CITIES, generate_many
+from pcm_lite.data.synthetic import CITIES, DATASETS, generate_many, make_styled_dataset
 from pcm_lite.data.synthetic.sample import make_sample
 from pcm_lite.paths import sample_dir
 
@@ -30,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=[*CITIES, "all"],
         help="city preset, or 'all' (one database per city in OUT/<city>) (default: none, required "
         "without --sample)",
+    )
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        choices=list(DATASETS),
+        help="a dataset of the zero-shot protocol instead of one city: the four cities in turn, with that "
+        "dataset's map conventions, recording and driving culture (default: none; give --city or --dataset)",
     )
     parser.add_argument("--n", type=positive_int, default=None,
                         help="scenarios per city (default: none, required without --sample)")
@@ -74,6 +82,18 @@ def run(args: argparse.Namespace) -> int:
                 f"{c['bytes'] / 1e6:6.2f} MB"
             )
         print(f"wrote {sample_dir()} in {time.perf_counter() - t0:.1f} s")
+        return 0
+    if args.dataset is not None:
+        if args.city is not None:
+            raise CLIError("--city and --dataset exclude each other", "give one of them")
+        missing = [f"--{k}" for k in ("n", "out") if getattr(args, k) is None]
+        if missing:
+            raise CLIError(f"{', '.join(missing)} required with --dataset",
+                           f"e.g. pcm-lite make-data --dataset {args.dataset} --n 40 --out DIR")
+        files = make_styled_dataset(args.out, args.dataset, args.n, args.seed, split=args.split,
+                                    progress=progress, jobs=args.jobs)
+        dt = time.perf_counter() - t0
+        print(f"{args.dataset}: {len(files)} scenarios -> {args.out} in {dt:.1f} s")
         return 0
     missing = [f"--{k}" for k in ("city", "n", "out") if getattr(args, k) is None]
     if missing:
