@@ -57,12 +57,14 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
+from IPython.display import Markdown, display
 from matplotlib.patches import FancyArrowPatch
 from torch import nn
 
 from pcm_lite import paths
 from pcm_lite.config import lite, paper
 from pcm_lite.data.dataset import sample_batch
+from pcm_lite.experiments.shipped import load_shipped
 from pcm_lite.model import disentangle, losses
 from pcm_lite.model.encoder import PerceiverEncoder, SceneEmbedding
 from pcm_lite.model.pcm import PCM, build_model
@@ -322,13 +324,17 @@ print(
 )
 
 
-# %% [markdown]
-# **What to see.** In our run (lite sizes, untrained embedding, the bundled batch) the real $\mathbf{Z}_M^-$ has, per
-# dim, means up to about ±2 and standard deviations between about 0.4 and 1.3, while $\boldsymbol\epsilon$ has means
-# within ±0.13 and standard deviations 0.93–1.06 (the printout above has the numbers of your run). So the intervention
-# puts in values of the right overall scale but of a different distribution per dim: $\tilde{\mathbf{Z}}_M$ is
-# "out of distribution" dim by dim. The paper's assumption that the latents are Gaussian holds here for the scale,
-# not for the shape; nothing in the loss forces the embedding towards $\mathcal{N}(0, I)$.
+# %% tags=["hide-input"]
+eps_mean, eps_std = zdv[:, n_plus:].mean(0), zdv[:, n_plus:].std(0)
+display(Markdown(rf"""
+**What to see** (computed from this run: lite sizes, untrained embedding, the batch above). The real
+$\mathbf{{Z}}_M^-$ has, per dim, means up to about ±{dim_mean.abs().max():.1f} and standard deviations between
+{dim_std.min():.2f} and {dim_std.max():.2f}, while $\boldsymbol\epsilon$ has means within ±{eps_mean.abs().max():.2f}
+and standard deviations {eps_std.min():.2f}–{eps_std.max():.2f}. So the intervention puts in values of the right
+overall scale but of a different distribution per dim: $\tilde{{\mathbf{{Z}}}}_M$ is "out of distribution" dim by
+dim. The paper's assumption that the latents are Gaussian holds here for the scale, not for the shape; nothing in
+the loss forces the embedding towards $\mathcal{{N}}(0, I)$.
+"""))
 
 # %% [markdown]
 # ## 4. Two branches and the intervention loss (Eq. 5)
@@ -447,35 +453,42 @@ print("original branch untouched; intervened branch only in training")
 # next section therefore looks where the intervention acts first, at the context $\mathbf{C}$.
 
 # %% [markdown]
-# ## 5. What the intervention does to the context: $\mathbf{C}$ against $\tilde{\mathbf{C}}$ as $k$ varies
+# ## 5. What the intervention does to a trained model: $\mathbf{C}$ against $\tilde{\mathbf{C}}$ as $k$ varies
 #
 # For each $k$ we intervene on the same $\mathbf{Z}_M$ (same seed), encode with the same weights and compare, per
-# latent token, $\tilde{\mathbf{C}}$ with $\mathbf{C}$: the cosine similarity, the relative distance
-# $\lVert\tilde{\mathbf{C}} - \mathbf{C}\rVert / \lVert\mathbf{C}\rVert$, and $\mathcal{L}_{do}$ of the untrained
-# `pcm_direct` decoder. $k = 1$ is the identity; $k = 0$ replaces the whole map embedding by noise (the agents'
-# tokens $\mathbf{Z}_X$ are never touched).
+# latent token, $\tilde{\mathbf{C}}$ with $\mathbf{C}$ (the cosine similarity and the relative distance
+# $\lVert\tilde{\mathbf{C}} - \mathbf{C}\rVert / \lVert\mathbf{C}\rVert$) and the two predictions
+# ($\mathcal{L}_{do}$, Eq. 5). An untrained PCM would say little: its decoder starts by predicting the physics
+# rollout whatever the context, so its $\mathcal{L}_{do}$ is 0 for every $k$ (section 4). So this section uses the
+# course's **trained** PCM-lite (`checkpoints/pcm.pt`, trained with $k = 0.5$, $\lambda = 1$; notebook 08 says
+# how it was made). $k = 1$ is the identity; $k = 0$ replaces the whole map embedding by noise (the agents'
+# tokens $\mathbf{Z}_X$ are never touched). With `FULL = True` (paper sizes, for which no trained model ships)
+# an untrained PCM stands in.
 
 # %%
-torch.manual_seed(SEED)
-direct = build_model("pcm_direct", dataclasses.replace(cfg, model=mcfg)).eval()
+if FULL:
+    torch.manual_seed(SEED)
+    pcm5, trained5 = build_model("pcm", dataclasses.replace(cfg, model=mcfg)).eval(), False
+else:
+    pcm5, trained5 = load_shipped("pcm")[0], True
 with torch.no_grad():
-    zx_d, zm_d, av_d, mv_d = direct.embed(batch)
-    C = direct.encoder(zx_d, zm_d, av_d, mv_d)[0]  # (B, N_l, d)
-    rollout = direct.decoder.rollout(batch.state0)
-    traj = direct.decoder(C, rollout)["traj"]
+    zx_d, zm_d, av_d, mv_d = pcm5.embed(batch)
+    C = pcm5.encoder(zx_d, zm_d, av_d, mv_d)[0]  # (B, N_l, d)
+    rollout = pcm5.decoder.rollout(batch.state0)  # (B, m, T, 4)
+    traj = pcm5.decoder(C, rollout)["traj"]  # (B, m, T, 5)
     sweep = {"k": [], "cos": [], "rel": [], "l_do": []}
     C_tilde = {}
     for k in K_GRID:
         zm_do = disentangle.intervene(zm_d, k, torch.Generator().manual_seed(SEED))
-        Ct = direct.encoder(zx_d, zm_do, av_d, mv_d)[0]
+        Ct = pcm5.encoder(zx_d, zm_do, av_d, mv_d)[0]
         C_tilde[k] = Ct
         sweep["k"].append(k)
         sweep["cos"].append(float(torch.cosine_similarity(C, Ct, dim=-1).mean()))
         sweep["rel"].append(float((Ct - C).norm() / C.norm()))
         sweep["l_do"].append(
-            float(losses.intervention_loss(traj, direct.decoder(Ct, rollout)["traj"], batch.target_mask))
+            float(losses.intervention_loss(traj, pcm5.decoder(Ct, rollout)["traj"], batch.target_mask))
         )
-print(" k     cos(C, C~)  |C~-C|/|C|  L_do (m^2, untrained pcm_direct)")
+print(f" k     cos(C, C~)  |C~-C|/|C|  L_do (m^2, {'trained' if trained5 else 'untrained'} PCM)")
 for i, k in enumerate(sweep["k"]):
     print(f"{k:5.3f}  {sweep['cos'][i]:9.4f}  {sweep['rel'][i]:9.4f}  {sweep['l_do'][i]:9.4f}")
 
@@ -495,15 +508,17 @@ fig, axes = plt.subplots(1, 2, figsize=(11, 3.3))
 ax = axes[0]
 ax.plot(sweep["k"], sweep["cos"], "o-", label=r"cos($C$, $\tilde C$) per latent, mean")
 ax.plot(sweep["k"], sweep["rel"], "s-", label=r"$\|\tilde C - C\| / \|C\|$")
+ax.set_ylim(0, 1.05)
 ax2 = ax.twinx()
 ax2.plot(sweep["k"], sweep["l_do"], "^-", color="tab:green", label=r"$L_{do}$ (m$^2$, right axis)")
 ax2.set_ylabel(r"$L_{do}$ (m$^2$)")
+ax2.set_ylim(0, max(sweep["l_do"]) * 1.15 or 1.0)
 ax.set_xlabel("k (fraction of invariant dims kept)")
 ax.set_ylabel("similarity / relative distance")
 ax.grid(alpha=0.3)
-ax.legend(fontsize=7, loc="center right")
-ax2.legend(fontsize=7, loc="lower right")
-ax.set_title("untrained pcm_direct: the context as k varies", fontsize=9)
+ax.legend(fontsize=7, loc="center left")
+ax2.legend(fontsize=7, loc="center right")
+ax.set_title(f"{'trained' if trained5 else 'untrained'} PCM: the context and L_do as k varies", fontsize=9)
 ax = axes[1]
 dims = np.arange(mcfg.d)
 ax.plot(dims, flat.std(0), lw=1, label=r"std of $C$ per dim")
@@ -517,18 +532,22 @@ fig.tight_layout()
 fig.savefig(FIG_DIR / "04_context_vs_k.png", dpi=100)
 plt.show()
 
-
-# %% [markdown]
-# **What we measured** (default parameters, untrained weights, one noise draw per $k$; your printout has the
-# numbers of your run). At $k = 1$ nothing changes. At $k = 0.5$ the mean cosine similarity between matching latents of
-# $\mathbf{C}$ and $\tilde{\mathbf{C}}$ is about 0.98 and the relative distance about 0.20; at $k = 0$ (the whole map
-# embedding is noise, only $\mathbf{Z}_X$ intact) the cosine drops only to about 0.97 (distance 0.23): most of each row
-# of $\mathbf{C}$ is its learned latent, which starts at unit scale (notebook 05) and which no intervention touches.
-# $\mathcal{L}_{do}$ of the untrained direct decoder is 0 for every $k$: its $\mu$ rows start at zero (section 4), so
-# its prediction cannot react to $\tilde{\mathbf{C}}$ yet. The right panel shows that the intervention disturbs
-# **every** dim of $\mathbf{C}$, not an "invariant half": attention and feed-forward layers mix the dims of
-# $\mathbf{Z}_M$. What training with $\mathcal{L}_{do}$ has to achieve is therefore a decoder (and encoder) whose
-# *prediction* no longer reacts to how $\tilde{\mathbf{C}}$ differs from $\mathbf{C}$.
+# %% tags=["hide-input"]
+at = {k: i for i, k in enumerate(sweep["k"])}
+kh = min(K_GRID, key=lambda k: abs(k - 0.5))
+display(Markdown(rf"""
+**What this run measured** ({'the trained PCM-lite' if trained5 else 'an untrained PCM'}, one noise draw per
+$k$, the batch above). At $k = 1$ nothing changes. At $k = {kh:g}$ the mean cosine similarity between matching
+latents of $\mathbf{{C}}$ and $\tilde{{\mathbf{{C}}}}$ is {sweep['cos'][at[kh]]:.2f} and the relative distance
+{sweep['rel'][at[kh]]:.2f}; at $k = 0$ (the whole map embedding is noise, only $\mathbf{{Z}}_X$ intact) they are
+{sweep['cos'][at[0.0]]:.2f} and {sweep['rel'][at[0.0]]:.2f}. $\mathcal{{L}}_{{do}}$, the mean squared distance
+between the two predictions, is {sweep['l_do'][at[kh]]:.3g} m² at $k = {kh:g}$ and {sweep['l_do'][at[0.0]]:.3g} m²
+at $k = 0$. The right panel shows that the intervention disturbs **every** dim of $\mathbf{{C}}$, not an
+"invariant half": attention and feed-forward layers mix the dims of $\mathbf{{Z}}_M$. What training with
+$\mathcal{{L}}_{{do}}$ has to achieve is therefore a decoder (and encoder) whose *prediction* reacts little to
+how $\tilde{{\mathbf{{C}}}}$ differs from $\mathbf{{C}}$ at the trained $k$; compare the $\mathcal{{L}}_{{do}}$ at
+$k = {kh:g}$ with the one at $k = 0$, a noise level the model never trained against.
+"""))
 
 # %% [markdown]
 # ## 6. A toy experiment: when does the intervention help?
@@ -625,17 +644,25 @@ fig.savefig(FIG_DIR / "04_toy.png", dpi=100)
 plt.show()
 
 
+# %% tags=["hide-input"]
+lrn_plain, lrn_do = mean_err["plain, learned embedding"], mean_err["do, learned embedding"]
+ldo = {name: float(np.mean([r["L_do (train)"] for r in runs])) for name, runs in toy.items()}
+display(Markdown(rf"""
+**What this run shows** (default parameters, mean of {TOY_SEEDS} seeds; the table above has every seed).
+
+* **Fixed split** -- the plain model leans on the shortcut: test MSE {fixed_plain['train domain (c=1)']:.3f} in
+  the training domain, {fixed_plain['shift c=0']:.2f} when the cue is absent and {fixed_plain['shift c=-1']:.2f}
+  when it flips. The intervened model gets {fixed_do['shift c=0']:.2f} and {fixed_do['shift c=-1']:.2f} in the two
+  shifted domains and pays {fixed_do['train domain (c=1)']:.3f} in the training domain (it gave up a cue that works
+  there). Its final $\mathcal{{L}}_{{do}}$ is {ldo['do, fixed split']:.3f}, against {ldo['plain, fixed split']:.2f}
+  for the plain model.
+* **Learned embedding** -- with the intervention, $\mathcal{{L}}_{{do}}$ is {ldo['do, learned embedding']:.3f}, yet
+  the shifted-domain errors are {lrn_do['shift c=0']:.2f} and {lrn_do['shift c=-1']:.2f} (plain:
+  {lrn_plain['shift c=0']:.2f} and {lrn_plain['shift c=-1']:.2f}). Where they are as bad as the plain model's, the
+  embedding routed the shortcut into the *first* half of $\mathbf{{z}}$, which the intervention never touches.
+"""))
+
 # %% [markdown]
-# **What the run shows** (default parameters; the table has every seed).
-#
-# * **Fixed split** — the intervention does what the picture promises. The plain model leans on the shortcut: test MSE
-#   0.003 in the training domain but about 0.95 when the cue is absent and about 3.7 when it flips. The intervened
-#   model gets about 0.13 in both shifted domains, and pays for it in the training domain (about 0.07 instead of
-#   0.003: it gave up a cue that works there). Its final $\mathcal{L}_{do}$ is 0.013, against 1.25 for the plain model.
-# * **Learned embedding** — the intervention changes nothing here. Its $\mathcal{L}_{do}$ is 0.001 (the prediction
-#   ignores the second half of $\mathbf{z}$), yet the shifted-domain errors are as bad as the plain model's (about 0.93
-#   and 3.7): the embedding routed the shortcut into the *first* half, which the intervention never touches.
-#
 # The lesson: $do(\mathbf{Z}_M^-)$ removes what is *in* $\mathbf{Z}_M^-$; it does not decide what goes there. In PCM the
 # map embedding is learned, so whether domain-specific information ends up in $\mathbf{Z}_M^-$ depends on training —
 # the GMM loss of the intervened branch, the architecture, the data. The paper reports gains from the intervention
@@ -738,7 +765,7 @@ print("my_l_do matches pcm_lite.model.losses.intervention_loss")
 #   training. In `pcm_lite.model.losses`: `intervention_loss` (masked mean over steps and modes).
 # - **What we measured**: an untrained PCM's original branch is identical with and without the intervened one,
 #   and its $\mathcal{L}_{do}$ is exactly 0 (the residual decoder predicts the rollout); $\tilde{\mathbf{C}}$ departs
-#   from $\mathbf{C}$ smoothly as $k$ decreases (cosine about 0.98 at $k = 0.5$) and in every dim of $\mathbf{C}$; in
+#   from $\mathbf{C}$ smoothly as $k$ decreases, in every dim of $\mathbf{C}$, and section 5 printed by how much; in
 #   the toy, the intervention protects against a spurious cue when the split matches the truly domain-specific dims,
 #   and not at all when a learned embedding may move the cue into $\mathbf{Z}^+$.
 #

@@ -29,7 +29,7 @@
 #   $\mathbf{V}_i = \mathbf{C}_i\mathbf{W}_V$, $\mathbf{A} = \texttt{Softmax}(\mathbf{Q}\mathbf{K}^\top/\sqrt{d_k})$ —
 #   as one cross-attention step by hand and match the package;
 # - read the output head $(\mu_x, \mu_y, \log\sigma_x, \log\sigma_y, \rho)$ + logits and the *residual on the rollout*;
-# - read attention maps of an untrained and a briefly trained model;
+# - read attention maps of an untrained and a trained model;
 # - assemble `PCM` with its ablation switches, count its parameters at lite and paper sizes, and contrast it with
 #   Wayformer-lite.
 #
@@ -53,7 +53,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import dataclasses
 import math
-import time
 
 import matplotlib.pyplot as plt
 import torch
@@ -62,8 +61,8 @@ from torch import nn
 
 from pcm_lite import paths
 from pcm_lite.config import lite, paper
-from pcm_lite.data.batch import Batch
 from pcm_lite.data.dataset import sample_batch
+from pcm_lite.experiments.shipped import load_shipped
 from pcm_lite.model import decoder, losses
 from pcm_lite.model.attention import FeedForward, MultiHeadAttention
 from pcm_lite.model.decoder import CausalAttentionLayer, CausalODEDecoder, RolloutQuery, rollout_features
@@ -80,10 +79,6 @@ THREADS: int = 0  # torch CPU threads; 0 = $PCM_LITE_THREADS or 2 (the course la
 CITY: str = ""  # city under data/sample/ ("" = the first found); a random batch if none is bundled
 DATA_DIR: str = ""  # or any ScenarioNet folder (overrides CITY), e.g. real data
 BATCH: int = 8  # samples in the demo batch
-TRAIN_STEPS: int = 25  # AdamW steps of the quick training run (0 = skip it)
-TRAIN_SAMPLES: int = 128  # samples it trains on
-TRAIN_BATCH: int = 32  # its batch size
-TRAIN_LR: float = 0.003  # its learning rate
 
 # %%
 seed_everything(SEED)
@@ -285,7 +280,7 @@ print("each mode distributes one unit of attention over the latents, and one ove
 #
 # | channel | code | transform | unit |
 # | --- | --- | --- | --- |
-# | $\mu_x, \mu_y$ | `traj[..., 0:2]` | rollout $+\ 20\,\mathrm{m} \times$ head output (residual, below) | m |
+# | $\mu_x, \mu_y$ | `traj[..., 0:2]` | rollout $+\ 20\,\mathrm{m} \times$ head offset: $\Phi\,\mathbf{c}_j$, a cubic B-spline over the 60 steps (residual, below) | m |
 # | $\log\sigma_x, \log\sigma_y$ | `traj[..., 2:4]` | raw head output; the loss clips it to $[-1.609, 5]$, i.e. $\sigma\in[0.2, 148]$ m | log m |
 # | $\rho$ | `traj[..., 4]` | $0.5\tanh(\cdot)$: always a valid correlation in $[-0.5, 0.5]$ | — |
 # | mode score | `logits` (B, m) | raw; `softmax` gives the mode probabilities | — |
@@ -312,7 +307,8 @@ def decision(title, doc=decoder.__doc__):
 display(
     Markdown(
         "\n\n".join(
-            decision(t) for t in ("Residual on the rollout", "Output channels", "The ODE sees only the state")
+            decision(t) for t in ("Residual on the rollout", "A smooth residual", "Output channels",
+                                  "The ODE sees only the state")
         )
     )
 )
@@ -321,7 +317,7 @@ display(
 # %% [markdown]
 # `pcm_lite.model.decoder.CausalODEDecoder` is $f_{\theta_2}$: the rollout queries (or, with `use_ode=False`, $m$
 # learned vectors), `cfg.dec_layers` causal attention layers and the head. Its constructor, below, builds these parts
-# and sets the $\mu$ rows of the head to zero:
+# and starts the $\mu$ part of the head at zero:
 
 # %%
 show_source(CausalODEDecoder.__init__)
@@ -432,24 +428,28 @@ assert "traj_do" not in shapes[("PCM", "eval")], "at test time only the original
 print(f"lite PCM {by[('lite', 'pcm')]:,} parameters, paper PCM {by[('paper', 'pcm')]:,}")
 
 
-# %% [markdown]
-# **What to see.** The lite PCM has 304,121 parameters, the paper-size one 10,147,033 (33× more). At paper size the
-# decoder dominates (7.86 M: 8 layers of width 240 with a 4 × 240 feed-forward); the $m = 6$ ODE MLPs are small
-# (28,044 lite, 250,812 paper), and the intervention adds no parameter (`pcm_no_dis` has the same count as `pcm`).
-# Wayformer-lite (252,653 / 9,766,141) has neither the ODE nor the rollout-query MLP, but 6 learned query vectors.
-# In training mode PCM returns both branches (`traj`, `traj_do`) and the rollouts; in eval mode only the original
-# branch; Wayformer-lite never returns `rollout` or `traj_do`.
+# %% tags=["hide-input"]
+row = {(r["preset"], r["model"]): r for r in rows}
+lp, pp = row[("lite", "pcm")], row[("paper", "pcm")]
+lw, pw = row[("lite", "wayformer")], row[("paper", "wayformer")]
+display(Markdown(
+    f"**What to see** (counted above). The lite PCM has {lp['total']:,} parameters, the paper-size one "
+    f"{pp['total']:,} ({pp['total'] / lp['total']:.0f}× more). At paper size the decoder dominates "
+    f"({pp['decoder'] / 1e6:.2f} M: 8 layers of width 240 with a 4 × 240 feed-forward); the $m = 6$ ODE MLPs are "
+    f"small ({lp['of which ODE']:,} lite, {pp['of which ODE']:,} paper), and the intervention adds no parameter "
+    f"(`pcm_no_dis` has the same count as `pcm`). Wayformer-lite ({lw['total']:,} / {pw['total']:,}) has neither "
+    "the ODE nor the rollout-query MLP, but 6 learned query vectors. In training mode PCM returns both branches "
+    "(`traj`, `traj_do`) and the rollouts; in eval mode only the original branch; Wayformer-lite never returns "
+    "`rollout` or `traj_do`."))
 
 # %% [markdown]
-# ## 5. Attention maps: untrained and briefly trained
+# ## 5. Attention maps: untrained and trained
 #
 # Which context latents does each mode read, and how do the modes look at each other? We plot, for one sample, the
 # last decoder layer's cross-attention (6 modes × $N_\ell$ latents) and the modes' self-attention (6 × 6), averaged
-# over heads — first for the untrained lite PCM, then after `TRAIN_STEPS` AdamW steps on `TRAIN_SAMPLES` samples of the
-# bundled city (the full objective, Eq. 7, with both branches). To keep it in seconds on 2 cores the quick run uses the
-# **euler** solver (`ode_method="euler"`, 13 vector-field evaluations instead of rk4's 49; notebook 02 compares
-# solvers); everything else is the lite preset. A few dozen steps do not make a good predictor (notebook 07 trains
-# properly); the point is to see whether and how the maps change.
+# over heads -- first for an untrained lite PCM, then for the course's **trained** PCM-lite (`checkpoints/pcm.pt`,
+# 20 epochs on 400 generated scenes of the source dataset; notebook 08 says how it was made and evaluates it). With
+# `FULL = True` (paper sizes, for which no trained model ships) only the untrained maps are drawn.
 
 # %%
 def attention_maps(mdl, b):
@@ -470,58 +470,30 @@ def latent_spread(mdl, b):  # how different are the N_l rows of C? |C - mean ove
     return float((C_ - C_.mean(1, keepdim=True)).norm() / C_.norm())
 
 
-quick_cfg = dataclasses.replace(lite().model, ode_method="euler")
 torch.manual_seed(SEED)
-quick = PCM(quick_cfg, T_H, T)
-maps = {"untrained": attention_maps(quick, batch)}
-spread = {"untrained": latent_spread(quick, batch)}
-history = []
-if TRAIN_STEPS > 0:
-    train_data, _ = sample_batch(
-        TRAIN_SAMPLES, cfg.features, torch.Generator().manual_seed(SEED + 1), city=CITY, data_dir=DATA_DIR
-    )
-    steps = TRAIN_STEPS * (10 if FULL else 1)
-    opt = torch.optim.AdamW(quick.parameters(), lr=TRAIN_LR)
-    order = torch.Generator().manual_seed(SEED)
-    t0 = time.perf_counter()
-    quick.train()
-    for _ in range(steps):
-        idx = torch.randperm(len(train_data), generator=order)[:TRAIN_BATCH]
-        mb = Batch(
-            *(
-                getattr(train_data, f)[idx]
-                for f in ("agents", "agents_mask", "map", "map_mask", "state0", "target", "target_mask")
-            )
-        )
-        out_q = quick(mb, generator=order)
-        loss, log = losses.pcm_loss(out_q, mb, quick_cfg.lambda_do)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(quick.parameters(), 5.0)
-        opt.step()
-        history.append(log)
-    train_s = time.perf_counter() - t0
-    maps["trained"] = attention_maps(quick, batch)
-    spread["trained"] = latent_spread(quick, batch)
-    print(
-        f"{steps} steps in {train_s:.1f} s: loss {history[0]['loss']:.1f} -> {history[-1]['loss']:.1f}, "
-        f"L_do {history[0]['l_do']:.3g} -> {history[-1]['l_do']:.3g}"
-    )
+untrained = PCM(mcfg, T_H, T)
+models5 = {"untrained": untrained}
+if not FULL:
+    models5["trained"] = load_shipped("pcm")[0]
+maps = {name: attention_maps(mdl, batch) for name, mdl in models5.items()}
+spread = {name: latent_spread(mdl, batch) for name, mdl in models5.items()}
+stats = {}
 for name, (a_c, a_s) in maps.items():
-    print(
-        f"{name:>9}: entropy of cross rows {row_entropy(a_c):.4f} (uniform {math.log(a_c.shape[1]):.4f}), "
-        f"max |A - 1/N_l| = {(a_c - 1 / a_c.shape[1]).abs().max():.1e}; self rows {row_entropy(a_s):.4f} "
-        f"(uniform {math.log(a_s.shape[1]):.4f}); spread of C across latents {spread[name]:.4f}"
-    )
+    n_l = a_c.shape[1]
+    stats[name] = {"cross_entropy": row_entropy(a_c), "cross_uniform": math.log(n_l),
+                   "cross_dev": float((n_l * a_c - 1).abs().mean()), "cross_max": float(a_c.max()),
+                   "self_entropy": row_entropy(a_s), "self_uniform": math.log(a_s.shape[1]),
+                   "spread": spread[name]}
+    print(f"{name:>9}: entropy of cross rows {stats[name]['cross_entropy']:.3f} (uniform "
+          f"{stats[name]['cross_uniform']:.3f}), mean |N_l A - 1| = {stats[name]['cross_dev']:.2f}; self rows "
+          f"{stats[name]['self_entropy']:.3f} (uniform {stats[name]['self_uniform']:.3f}); spread of C across "
+          f"latents {spread[name]:.2f}")
 
 # %%
 for name, (a_c, a_s) in maps.items():
     check_close(f"{name}: cross rows sum to 1", a_c.sum(-1), torch.ones(a_c.shape[0]), atol=1e-5)
     check_close(f"{name}: self rows sum to 1", a_s.sum(-1), torch.ones(a_s.shape[0]), atol=1e-5)
-if history:
-    assert all(math.isfinite(h["loss"]) for h in history), "the quick training diverged"
-    assert history[-1]["loss"] < history[0]["loss"], "the loss should fall during the quick run"
-print("attention rows are distributions; the quick run's loss fell")
+print("attention rows are distributions")
 
 # %%
 fig, axes = plt.subplots(
@@ -532,7 +504,7 @@ for r, (name, (a_c, a_s)) in enumerate(maps.items()):
     im = axes[r, 0].imshow(a_c, aspect="auto", cmap="magma", vmin=0, vmax=4 / n_l, interpolation="nearest")
     axes[r, 0].set_title(
         f"{name}: last layer's cross-attention, modes over latents "
-        f"(uniform = 1/{n_l}; max |A - 1/{n_l}| = {(a_c - 1 / n_l).abs().max():.1e})",
+        f"(uniform = 1/{n_l}; colour scale 0 to 4/{n_l})",
         fontsize=9,
     )
     axes[r, 0].set_ylabel("mode j")
@@ -546,40 +518,31 @@ for r, (name, (a_c, a_s)) in enumerate(maps.items()):
 fig.tight_layout()
 fig.savefig(FIG_DIR / "05_attention_maps.png", dpi=100)
 plt.show()
-if history:
-    fig, ax = plt.subplots(figsize=(5, 2.6))
-    ax.plot([h["loss"] for h in history], label="loss (Eq. 7)")
-    ax.plot([h["gmm"] for h in history], label="GMM, original branch")
-    ax.set_yscale("symlog")
-    ax.set_xlabel("step")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    ax.set_title("quick training run", fontsize=9)
-    fig.tight_layout()
-    plt.show()
 
+# %% tags=["hide-input"]
+u = stats["untrained"]
+text = (f"**What this run shows.** Untrained, the maps are close to uniform: the cross rows' entropy is "
+        f"{u['cross_entropy']:.3f} nats against {u['cross_uniform']:.3f} for uniform, and the weights differ from "
+        f"$1/N_\\ell$ by {100 * u['cross_dev']:.0f} % on average. ")
+if "trained" in stats:
+    t = stats["trained"]
+    text += (f"Trained, the cross rows' entropy is {t['cross_entropy']:.3f} nats, the mean deviation from uniform "
+             f"{100 * t['cross_dev']:.0f} % and the largest weight {t['cross_max']:.3f} "
+             f"(uniform: {1 / maps['trained'][0].shape[1]:.3f}); the modes' self-attention has entropy "
+             f"{t['self_entropy']:.3f} (uniform {t['self_uniform']:.3f}). ")
+text += (f"A mode can only prefer some latents if their keys differ, i.e. if the rows of $\\mathbf{{C}}$ differ: "
+         f"their spread around their mean is {100 * u['spread']:.0f} % of $\\lVert\\mathbf{{C}}\\rVert$ untrained"
+         + (f" and {100 * stats['trained']['spread']:.0f} % trained." if "trained" in stats else "."))
+display(Markdown(text))
 
 # %% [markdown]
-# **What the run shows** (default parameters; the printout has your numbers). The loss falls (in our run from about
-# 10 000 to 370 in 25 steps — mostly the Gaussian NLL of untrained modes far from the truth) and $\mathcal{L}_{do}$ grows
-# from exactly 0 (the residual decoder starts at the rollout, notebook 04) to about $7\cdot10^{-4}$ m². The attention
-# maps are close to uniform, but not flat: the largest deviation from $1/32$ is $1.0\cdot10^{-2}$ untrained and
-# $8\cdot10^{-3}$ after the quick run (about a third of the uniform weight; row entropy 3.456 against 3.466 for
-# uniform), and the modes attend to each other almost uniformly (row entropy 1.790 against 1.792).
-#
-# A mode can only prefer some latents if their keys differ, i.e. if the rows of $\mathbf{C}$ differ: here their spread
-# around their mean is 94 % of $\lVert\mathbf{C}\rVert$ untrained and 42 % after the quick run (its high learning rate
-# grows the part that all latents share). That needs the Perceiver's learned latents to start at **unit scale**. An
-# earlier version of `pcm_lite` started them at 0.02 (as DeepMind's Perceiver IO does): the pre-LayerNorm hides the
-# scale from the cross-attention's queries, but not from its residual, so every latent (norm ≈ 0.16) received almost
-# the same average of the tokens (norm ≈ 2). The rows of $\mathbf{C}$ were then within 6 % of their mean untrained
-# and 0.7 % after this quick run, and this decoder's attention stayed within 0.1 % of uniform: Eq. (4) reduced to
-# mean-pooling $\mathbf{C}$. In a 200-step `pcm_lite.training.loop` run on gridtown (not part of this notebook) the unit-scale
-# latents kept the decoder's attention about 30 % (mean $|N_\ell A - 1|$) from uniform, against 2–3 % with the small
-# ones, while the test minADE6 / minFDE6 at that budget were the same (1.25 / 3.16 m against 1.24 / 3.21 m): whether
-# the modes learn to read different latents is worth checking after longer training in notebook 07. And a lesson for
-# any attention map: with an automatic colour scale, a map that differs from uniform by 0.1 % looks just as structured
-# as a sharp one — read the scale (the plots above use a fixed one, $0$ to $4\times$ uniform).
+# That spread needs the Perceiver's learned latents to start at **unit scale**. An earlier version of `pcm_lite`
+# started them at 0.02 (as DeepMind's Perceiver IO does): the pre-LayerNorm hides the scale from the
+# cross-attention's queries, but not from its residual, so every latent received almost the same average of the
+# tokens, the rows of $\mathbf{C}$ stayed within a few per cent of their mean and the decoder's attention within
+# 0.1 % of uniform: Eq. (4) reduced to mean-pooling $\mathbf{C}$. A lesson for any attention map: with an automatic
+# colour scale, a map that differs from uniform by 0.1 % looks just as structured as a sharp one -- read the scale
+# (the plots above use a fixed one, $0$ to $4\times$ uniform).
 
 # %% [markdown]
 # ## 6. Exercises
@@ -701,13 +664,13 @@ show_source(CausalODEDecoder.forward)
 #   ($\mathbf{Q}_j$ from the rollout's query, $\mathbf{K}_i, \mathbf{V}_i$ from $\mathbf{C}_i$), self-attention among the
 #   modes, feed-forward; `cfg.dec_layers` of them (paper 8, lite 2).
 # - **Output head**: $(\mu_x, \mu_y, \log\sigma_x, \log\sigma_y, \rho)$ per step + one logit per mode; $\mu$ is a
-#   residual on the rollout whose weights start at zero, so an untrained PCM predicts the physics rollout exactly;
+#   residual on the rollout in a smooth cubic B-spline basis (8 control points per axis, 0 at $t_H$) whose weights
+#   start at zero, so an untrained PCM predicts the physics rollout exactly and a trained one cannot zig-zag;
 #   $\rho = 0.5\tanh(\cdot)$.
 # - **`model.PCM`** assembles notebooks 02–05; `use_ode` / `use_disentangle` give the ablations; `wayformer_lite` is
-#   the learned-query baseline. Sizes: 304,121 parameters (lite), 10,147,033 (paper). The decoder attention maps
-#   of the untrained and the briefly trained lite model are close to uniform but not flat; they can differ only because
-#   the rows of $\mathbf{C}$ do (unit-scale latents; at scale 0.02 the rows were nearly identical, spread 6 % → 0.7 %,
-#   and Eq. (4) was mean-pooling).
+#   the learned-query baseline; section 4 prints their sizes. Section 5 compares the decoder's attention maps of an
+#   untrained and the trained lite model; they can differ only because the rows of $\mathbf{C}$ do (unit-scale
+#   latents; at scale 0.02 the rows were nearly identical and Eq. (4) was mean-pooling).
 #
 # **Next.** Notebook 06 scores `traj` and `logits` with the GMM loss (Eq. 6) and adds $\mathcal{L}_{do}$ (Eq. 7);
 # notebook 07 trains the model properly.

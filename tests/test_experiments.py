@@ -81,37 +81,43 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     out = tmp_path / "results"
     args = ["reproduce", "--tiny", "--out", str(out), "--no-progress"]
     assert main([*args, "--threads", "1", "--jobs", "1"]) == 0
-    for name in ("zero_shot", "zero_shot_cities", "domain_gap", "ablation", "k_sensitivity",
-                 "lambda_sensitivity", "manoeuvre", "latency"):
+    for name in ("zero_shot", "zero_shot_all", "zero_shot_cities", "shift", "overlap", "extrapolation",
+                 "extrapolation_cities", "ablation", "k_sensitivity", "lambda_sensitivity", "manoeuvre",
+                 "latency"):
         assert (out / f"{name}.md").is_file() and (out / f"{name}.csv").is_file(), name
-    for fig in ("qualitative", "zero_shot_cities", "ablation", "k_sensitivity", "lambda_sensitivity",
+    for fig in ("qualitative", "zero_shot_cities", "overlap", "ablation", "k_sensitivity",
+                "lambda_sensitivity",
                 "latency", "loss_curves"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
-    # generated train and test splits never share a scene
+    # generated train and test splits never share a scene; only the source dataset (and, for the
+    # extrapolation test, the source city) is trained on
     from pcm_lite.data.scenarionet import read_dataset_summary
 
     dbs = sorted((out / "_data").iterdir())
     train = [d for d in dbs if "_train_" in d.name]
-    assert len(train) == 1 and train[0].name.startswith("gridtown_")  # only the source city is trained on
+    assert sorted(d.name.split("_")[0] for d in train) == ["dataset-source", "gridtown"]
     test_ids = set().union(*(read_dataset_summary(d)[0] for d in dbs if "_test_" in d.name))
-    assert len(dbs) == 5 and test_ids and not set(read_dataset_summary(train[0])[0]) & test_ids
+    train_ids = set().union(*(read_dataset_summary(d)[0] for d in train))
+    assert len(dbs) == 2 + 3 + 4 and test_ids and not train_ids & test_ids
     zs = (out / "zero_shot.md").read_text()
     for method in ("PCM-lite", "Wayformer-lite", "Constant velocity", "CTRV"):
         assert f"| {method} |" in zs
     assert " ± " in zs and "TINY RUN" in zs
     man = (out / "manoeuvre.md").read_text()
     header = man.splitlines()[2]
-    assert "gridtown (in-domain)" in man and "straight < 10°" in man and "turn > 45°" in man
+    assert "source (in-domain)" in man and "straight < 10°" in man and "turn > 45°" in man
     assert all(m in header for m in ("PCM-lite", "Wayformer-lite", "Constant velocity", "CTRV"))
     summary = (out / "SUMMARY.md").read_text()
     assert "What these numbers mean" in summary and "Ablation" in summary and "TINY RUN" in summary
     assert "smoke run" in summary and "NOT met" not in summary and "load average" in summary
     assert "minFDE6 by manoeuvre" in summary
+    assert "Extrapolation stress test" in summary and "Does the shift bite?" in summary
     # shared runs: PCM seed 0 (k = 0.5, lambda = 1) serves the zero-shot table, the ablation and both sweeps,
-    # so PCM at seed 0 trains 3 times (default, k = 0.2, lambda = 0) and 8 runs fill 12 table cells
+    # so PCM at seed 0 trains 3 times (default, k = 0.2, lambda = 0) and 8 runs fill 12 table cells; the
+    # extrapolation test trains PCM-lite and Wayformer-lite once more on its city
     runs = sorted(p.name for p in (out / "runs").iterdir())
-    assert len(runs) == 8
-    assert sum(r.startswith("pcm_") and r.endswith("_s0") and not r.startswith("pcm_no") for r in runs) == 3
+    assert len(runs) == 8 + 2
+    assert sum(r.startswith("pcm_") and r.endswith("_s0") and not r.startswith("pcm_no") for r in runs) == 4
     # a second call reuses every finished run (through the process pool of --jobs 2)
     import json
 
