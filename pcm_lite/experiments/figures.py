@@ -330,7 +330,7 @@ def plot_predictions(batch, preds: dict[str, dict], path=None, ncols: int | None
     spare = [axes[k // ncols][k % ncols] for k in range(B, nrows * ncols)]
     for ax in spare:
         ax.axis("off")
-    fig.suptitle("Unseen cities: best of the modes vs ground truth (target frame, metres)")
+    fig.suptitle("Unseen test sets: best of the modes vs ground truth (target frame, metres)")
     fig.tight_layout()
     if spare:
         spare[0].legend(list(handles.values()), list(handles), loc="center", fontsize=8, frameon=False)

@@ -27,7 +27,7 @@ from pcm_lite import paths
 from pcm_lite.data.synthetic.domains import SOURCE
 from pcm_lite.experiments.plans import LEARNED, Plan, prepare_datasets
 from pcm_lite.experiments.runs import evaluate_cities, run_key, variant_config
-from pcm_lite.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pcm_lite.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from pcm_lite.training.loop import train, training_threads
 from pcm_lite.utils import atomic_write_text
 
@@ -129,6 +129,17 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
             "metrics": now}
 
 
+def _finished(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds a run that ran all its steps (best.pt, history and a complete last.pt)."""
+    if not ((run_dir / "best.pt").is_file() and (run_dir / "history.json").is_file()):
+        return False
+    try:
+        last = read_checkpoint(run_dir / "last.pt", resumable=True)
+    except (OSError, CheckpointError):
+        return False
+    return int(last["global_step"]) >= int(last["total_steps"])
+
+
 def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tuple(SHIPPED),
                  progress: bool = True, threads: int | None = None,
                  from_runs: str | Path | None = None) -> dict[str, dict]:
@@ -158,16 +169,20 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
             if (done / "result.json").is_file() and (done / "best.pt").is_file():
                 reused, run_dir = done, done
         t0 = time.perf_counter()
-        if reused is None:
+        if reused is None and _finished(run_dir):  # an earlier make trained it to the end: take it
+            history = json.loads((run_dir / "history.json").read_text())
+            res = {"best_metrics": min(history, key=lambda h: h.get("val_brier_minFDE", math.inf))}
+        elif reused is None:
             res = train(cfg, [train_folder], out_dir=run_dir, model_name="pcm",
                         resume=run_dir / "last.pt" if (run_dir / "last.pt").is_file() else None,
                         threads=threads, progress=progress)
         else:
             history = json.loads((run_dir / "history.json").read_text())
             best = min(history, key=lambda h: h.get("val_brier_minFDE", math.inf))
-            res = {"best_metrics": best, "n_train": None, "n_val": None}
+            res = {"best_metrics": best}
         wall = time.perf_counter() - t0
         _, _, ck = load_checkpoint(run_dir / "best.pt")
+        samples = ((ck.get("data") or {}).get("train") or {}).get("samples")  # train + validation samples
         pt = save_checkpoint(folder / f"{variant}.pt", state_dict=ck["state_dict"], config=ck["config"],
                              model_name=ck.get("model_name", "pcm"), metrics=ck.get("metrics", {}))
         model, cfg2, _ = load_checkpoint(pt)
@@ -181,7 +196,7 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
             "data": {"dataset": SOURCE.name, "train_scenarios": RECIPE["n_train"],
                      "generator_seed": RECIPE["data_seed"], "test_scenarios_per_dataset": RECIPE["n_test"],
                      "test_generator_seed": RECIPE["data_seed"] + 1,
-                     "train_samples": res.get("n_train"), "val_samples": res.get("n_val")},
+                     "samples": samples, "val_fraction": cfg2.train.val_fraction},
             "seed": RECIPE["seed"],
             "epochs": RECIPE["epochs"],
             "best_epoch": (res.get("best_metrics") or {}).get("epoch"),
