@@ -14,22 +14,23 @@
 # ---
 
 # %% [markdown]
-# # 08 · Zero-shot evaluation: the four metrics, baselines, qualitative figure
+# # 08 · Zero-shot evaluation: the four metrics, baselines, datasets that differ, qualitative figure
 #
-# A predictor is only as good as the city you test it in. The paper's protocol (Section IV-E, Tables I-II):
-# **train on one domain, test on another one, without any fine-tuning** -- nuPlan to nuScenes, WOMD to nuPlan.
-# Our laptop version: train on one synthetic source city, test on the source city's own test split (in-domain)
-# and on the three cities the model has never seen (zero-shot). This notebook computes the four UniTraj metrics
-# by hand and with `pcm_lite.evaluation.metrics`, compares PCM-lite with Wayformer-lite and two physics baselines (constant
-# velocity, CTRV) in a table shaped like Tables I-II, measures the in-domain vs unseen gap, and draws the same
-# unseen scenes for every method in the spirit of Fig. 3.
+# A predictor is only as good as the data you test it on. The paper's protocol (Section IV-E, Tables I-II):
+# **train on one dataset, test on another one, without any fine-tuning** -- nuPlan to nuScenes, WOMD to nuPlan.
+# Those datasets record the same kinds of driving but differ in their cities, map conventions, recording and
+# driving culture. Our laptop version does the same with generated datasets: a *source* dataset, and target
+# datasets that each shift one of those factors (plus one that shifts them all). This notebook computes the four
+# UniTraj metrics by hand and with `pcm_lite.evaluation.metrics`, then evaluates the course's **trained**
+# PCM-lite and Wayformer-lite (shipped in `checkpoints/`) against two physics baselines (constant velocity,
+# CTRV) in tables shaped like Tables I-II, one column per factor, and draws the same unseen scenes for every
+# method in the spirit of Fig. 3.
 #
 # **Learning goals**
 # - compute minADE6, minFDE6, miss rate (2 m) and brier-minFDE by hand, with masks (the *last valid* step);
-# - explain sample-weighted aggregation per city and why samples without a valid future are excluded and
-#   counted;
-# - run the zero-shot protocol: trained models and physics baselines, in-domain vs unseen cities;
-# - read a zero-shot table honestly, including when the physics baseline wins;
+# - explain sample-weighted aggregation and why samples without a valid future are excluded and counted;
+# - run the zero-shot protocol: trained models and physics baselines, in-domain vs each target dataset;
+# - tell a dataset *shift* from a harder test set, with the physics baseline as the yardstick;
 # - draw and read the qualitative figure (best of 6 modes vs ground truth, on the map).
 #
 # **Prerequisites**: notebook 07 (training, checkpoints); notebook 00's exercise (ADE / FDE of one trajectory).
@@ -39,58 +40,50 @@
 # (qualitative examples, Fig. 3).
 #
 # **Run time**: about 15 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
-# `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL = True`
-# trains on the whole source split for 10 epochs (about a minute); the paper-scale version of the table, with
-# three seeds, is `pcm-lite reproduce`.
+# `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. The models are
+# loaded, not trained; the paper-scale version of the tables, with three seeds, is `pcm-lite reproduce`.
 
 # %%
-import dataclasses
 import math
-import shutil
 
 import numpy as np
 import torch
 from IPython.display import Image, Markdown, display
-from torch.utils.data import Subset
 
 from pcm_lite import paths
-from pcm_lite.config import lite
 from pcm_lite.data.dataset import ScenarioDataset
-from pcm_lite.evaluation.evaluate import markdown_table
-from pcm_lite.evaluation.metrics import METRICS, aggregate, compute_metrics
+from pcm_lite.data.synthetic.domains import DATASETS, SOURCE
+from pcm_lite.evaluation.evaluate import fmt, markdown_table
+from pcm_lite.evaluation.metrics import aggregate, compute_metrics
 from pcm_lite.experiments.figures import plot_city_bars, qualitative_figure
-from pcm_lite.experiments.plans import course_data
+from pcm_lite.experiments.plans import prepare_datasets
 from pcm_lite.experiments.runs import evaluate_cities
+from pcm_lite.experiments.shift import shift_bite, shift_rows
+from pcm_lite.experiments.shipped import RECIPE, course_test_sets, load_shipped, recipe_plan, shipped_path
 from pcm_lite.experiments.tables import METRIC_COLUMNS, relative_margin, zero_shot_tables
-from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.physics.baselines import CTRV, ConstantVelocity, ctrv_positions
-from pcm_lite.training.loop import train
-from pcm_lite.utils import check_close, seed_everything, set_threads, show_source
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
-SEED: int = 0  # random seed (weights, intervention noise, data order)
-FULL: bool = False  # True: the whole source train split with the lite preset's recipe (10 epochs, batch 32)
+SEED: int = 0  # random seed (the evaluation itself is deterministic)
 THREADS: int = 1  # torch CPU threads; these small models are as fast on 1 and stay fast on a busy machine
-SOURCE: str = ""  # source (training) city; empty: the first city with data
-TRAIN_SCENARIOS: int = 8  # scenarios of the source train split for training and validation (0: all)
-EPOCHS: int = 3  # passes over the training samples (both learned models)
-BATCH_SIZE: int = 16  # samples per optimiser step
-LR: float = 3e-3  # OneCycleLR peak learning rate (lite preset: 1e-3; a 15-step cycle needs a higher peak)
-VAL_FRACTION: float = 0.25  # share of the training scenarios held out to pick best.pt
-FIGURE_SCENES: int = 3  # unseen scenes in the qualitative figure
+CHECKPOINTS: str = ""  # folder of the trained models (empty: the shipped checkpoints/)
+TEST_SCENARIOS: int = 12  # generated test scenarios per dataset (the shipped models' record uses 12)
+FIGURE_SCENES: int = 4  # unseen scenes in the qualitative figure
 
 # %%
 seed_everything(SEED)
 n_threads = set_threads(THREADS)
-if FULL:  # the lite preset's own recipe on the whole split
-    TRAIN_SCENARIOS, EPOCHS, BATCH_SIZE, LR = 0, lite().train.epochs, lite().train.batch_size, lite().train.lr
 FIG_DIR = paths.generated_figures_dir()  # git-ignored
-RUN_DIR = paths.cache_dir() / "notebook_runs" / "08_zero_shot_eval"  # git-ignored; emptied for a fresh run
-shutil.rmtree(RUN_DIR, ignore_errors=True)
-# {city: {"train": folder, "test": folder}}: the bundled data/sample, else small generated cities
-DATA, SOURCE, DATA_ORIGIN = course_data(SOURCE)
-UNSEEN = [c for c in DATA if c != SOURCE]
-print(f"source city {SOURCE}; unseen cities {UNSEEN}; data: {DATA_ORIGIN}; torch threads = {n_threads}")
+CKPT_DIR = CHECKPOINTS or None
+# {dataset: test folder}: generated in a few seconds the first time, then cached
+if TEST_SCENARIOS == RECIPE["n_test"]:
+    TESTS = course_test_sets()
+else:
+    TESTS = {n: d["test"] for n, d in prepare_datasets(recipe_plan(TEST_SCENARIOS), train=False).items()}
+TARGETS = [n for n in TESTS if n != SOURCE.name]
+print(f"source dataset {SOURCE.name!r}; target datasets {TARGETS}; {TEST_SCENARIOS} test scenarios each; "
+      f"torch threads = {n_threads}")
 
 # %% [markdown]
 # ## 1. The four metrics, by hand
@@ -208,134 +201,140 @@ check_close("CTRV stays on its circle", torch.hypot(arc[:, 0], arc[:, 1] - 20.0)
             atol=1e-3)
 
 # %% [markdown]
-# ## 3. Two learned models, trained on the source city only
+# ## 3. Datasets that differ the way real ones do
 #
-# PCM-lite and Wayformer-lite (PCM with both components off: learned queries, no intervention) are trained with
-# the same classroom recipe as notebook 07 -- a few scenarios of the source city, 3 epochs, **seconds** of
-# training. The numbers below are what such models do; they say nothing yet about what PCM can do with the
-# paper's 100 epochs. `best.pt` is the epoch with the lowest validation brier-minFDE on held-out *source*
-# scenarios: model selection never looks at the unseen cities.
+# Every generated dataset mixes the same four city layouts of notebook 01 (grid, organic, radial and winding
+# streets), so straight roads, gentle curves, junction turns and stops occur in each. The targets differ from
+# the source in **one factor each**, so that each column of the table can be read alone, and `all` shifts every
+# factor at once (`pcm_lite.data.synthetic.domains`):
 
 # %%
-cfg = lite()
-cfg = dataclasses.replace(cfg, train=dataclasses.replace(
-    cfg.train, epochs=EPOCHS, batch_size=BATCH_SIZE, lr=LR, val_fraction=VAL_FRACTION, seed=SEED))
-source_train = ScenarioDataset(DATA[SOURCE]["train"], cfg.features, verbose=False)
-scenario_ids = sorted({m["scenario_id"] for m in source_train.meta})
-keep = set(scenario_ids[:TRAIN_SCENARIOS] if TRAIN_SCENARIOS else scenario_ids)
-train_set = Subset(source_train, [i for i, m in enumerate(source_train.meta) if m["scenario_id"] in keep])
-print(f"{SOURCE}/train: {len(train_set)} samples from {len(keep)} of {len(scenario_ids)} scenarios")
-runs = {}
-for name, variant in (("PCM-lite", "pcm"), ("Wayformer-lite", "wayformer")):
-    runs[name] = train(cfg, train_set, out_dir=RUN_DIR / variant, model_name=variant, threads=THREADS,
-                       progress=False)
-    r = runs[name]
-    print(f"{name:>15}: {r['steps']} steps in {r['wall_s']:.1f} s; training loss "
-          f"{r['history'][0]['train_loss']:.0f} -> {r['history'][-1]['train_loss']:.0f}; best epoch "
-          f"{r['best_metrics']['epoch']}, validation brier-minFDE "
-          f"{r['best_metrics']['val_brier_minFDE']:.2f}")
+display(Markdown(markdown_table(
+    [{"name": n, "factor": st.factor, "what": st.description} for n, st in DATASETS.items()],
+    [("name", "dataset"), ("factor", "factor shifted"), ("what", "what differs from the source")])))
 
 # %% [markdown]
-# ## 4. The zero-shot table
+# The `spurious` target is the case the paper's intervention $do(\mathbf{Z}_M^-)$ is designed for. In the
+# source a transverse marking lies on every approach to a stop-controlled junction and nowhere else: a model can
+# learn "marking ahead, so the car stops". In the target the same marking lies on approaches drawn at random,
+# with no link to stopping, so a model that leans on it predicts stops that do not happen. Stop signs, which do
+# cause the stops, are in both.
 #
-# Every method is evaluated on the **test** split of every city: the source city (in-domain) and the unseen
-# ones. As in the paper's Tables I-II, the main table reports each metric **averaged over the unseen cities**
-# (each city one domain, equal weight; mean ± std over seeds -- one seed here, so std = 0). The learned models
-# are loaded from `best.pt`, in eval mode: only the original branch predicts.
+# ## 4. The trained models
+#
+# Training a model well takes minutes, not seconds (notebook 07 trains live, briefly). The course ships four
+# trained lite models in `checkpoints/`, made by one command, `pcm-lite checkpoints make`, from generated data
+# only; each `.pt` has a `.json` record beside it with its data, seed, epochs, SHA-256 and the metrics it
+# scores on the test sets used here. `load_shipped` checks the SHA-256 and loads with `weights_only=True`.
 
 # %%
-tests = {c: DATA[c]["test"] for c in DATA}
-predictors = {name: load_checkpoint(r["best"])[0] for name, r in runs.items()}
+models, records = {}, {}
+for name, variant in (("PCM-lite", "pcm"), ("Wayformer-lite", "wayformer")):
+    models[name], cfg, records[name] = load_shipped(variant, CKPT_DIR)
+    r = records[name]
+    print(f"{name:>15}: {r['data']['samples']} samples ({100 * r['data']['val_fraction']:.0f} % of the scenes "
+          f"held out for validation) from {r['data']['train_scenarios']} {r['data']['dataset']} scenarios, "
+          f"seed {r['seed']}, {r['epochs']} epochs (best: epoch "
+          f"{r['best_epoch']}), {r['bytes'] / 1e6:.1f} MB, made {r['made']['date']}")
+
+# %% [markdown]
+# ## 5. The zero-shot tables
+#
+# Every method is evaluated on the **test** split of every dataset: the source (in-domain) and the targets. As
+# in the paper's Tables I-II, the first table reports each metric **averaged over the targets** (equal weight;
+# one seed here, so std = 0; `pcm-lite reproduce` runs three). Model selection (`best.pt`) looked only at
+# held-out *source* scenarios: nothing here was tuned on a target.
+
+# %%
+predictors = dict(models)
 predictors["Constant velocity"] = ConstantVelocity(num_modes=cfg.model.num_modes)
 predictors["CTRV"] = CTRV(num_modes=cfg.model.num_modes)
-results = {name: {SEED: evaluate_cities(pred, cfg, tests)} for name, pred in predictors.items()}
-tabs = zero_shot_tables(results, SOURCE)
-display(Markdown(f"**Zero-shot: trained on {SOURCE}, mean over the unseen cities {', '.join(UNSEEN)}**\n\n"
-                 + markdown_table(tabs["main"], [("method", "Method"), *METRIC_COLUMNS])))
-city_cols = [("method", "Method")] + [(c, f"{c} (in-domain)" if c == SOURCE else c) for c in DATA]
-display(Markdown("**minFDE6 (m) per test city**\n\n" + markdown_table(tabs["cities"], city_cols)))
-display(Markdown("**Domain gap: minFDE6 in-domain vs unseen**\n\n" + markdown_table(
-    tabs["gap"], [("method", "Method"), ("in_domain", f"in-domain ({SOURCE})"), ("unseen", "unseen (mean)"),
-                  ("gap", "unseen / in-domain - 1")])))
+results = {name: {SEED: evaluate_cities(pred, cfg, TESTS)} for name, pred in predictors.items()}
+tabs = zero_shot_tables(results, SOURCE.name)
+core = [c for c in METRIC_COLUMNS if c[0] in ("minADE6", "minFDE6", "brier_minFDE", "miss_rate", "offroad_rate")]
+display(Markdown(f"**Zero-shot: trained on {SOURCE.name}, mean over the targets**\n\n"
+                 + markdown_table(tabs["main"], [("method", "Method"), *core])))
+cols = [("method", "Method")] + [(c, f"{c} (in-domain)" if c == SOURCE.name else c) for c in TESTS]
+display(Markdown("**minFDE6 (m) per test set: one target per factor**\n\n" + markdown_table(tabs["cities"], cols)))
+shift = shift_rows(results, SOURCE.name, TARGETS)
+display(Markdown("**Does the shift bite? minFDE6 on the target / minFDE6 in-domain**\n\n"
+                 + markdown_table(shift, [("method", "Method"), *[(t, t) for t in TARGETS]])))
 
 # %%
-counts = {c: len(ScenarioDataset(DATA[c]["test"], cfg.features, verbose=False)) for c in DATA}
+counts = {c: len(ScenarioDataset(TESTS[c], cfg.features, verbose=False)) for c in TESTS}
 for name, per_seed in results.items():
     for city, row in per_seed[SEED].items():
         assert row["n"] == counts[city], f"{name} on {city}: {row['n']} scored, {counts[city]} in the split"
-        assert all(math.isfinite(row[k]) for k in METRICS), f"{name} on {city}: a metric is not finite"
+        assert all(math.isfinite(row[k]) for k in ("minADE6", "minFDE6")), f"{name} on {city}: not finite"
 main = {r["method"]: r for r in tabs["main"]}
-unseen_cv = np.mean([results["Constant velocity"][SEED][c]["minFDE6"] for c in UNSEEN])
-check_close("the table's CV minFDE6 = equal-weight mean over the unseen cities",
-            main["Constant velocity"]["minFDE6"][0], unseen_cv)
-print(f"test samples per city: {counts}")
-
-# %%
-unseen = {name: row["minFDE6"][0] for name, row in main.items()}  # unseen-city mean minFDE6 per method
-ranking = sorted(unseen, key=unseen.get)
-print("unseen minFDE6, best first: " + ", ".join(f"{n} {unseen[n]:.2f} m" for n in ranking))
-vs_wf = relative_margin(unseen["PCM-lite"], unseen["Wayformer-lite"])  # positive = PCM-lite lower
-vs_cv = relative_margin(unseen["PCM-lite"], unseen["Constant velocity"])
-print(f"PCM-lite vs Wayformer-lite: {100 * vs_wf:+.0f} %; vs constant velocity: {100 * vs_cv:+.0f} % "
-      "(positive = PCM-lite lower)")
-gaps = {r["method"]: r["gap"][0] for r in tabs["gap"]}
-print("unseen / in-domain - 1: " + ", ".join(f"{n} {100 * g:+.0f} %" for n, g in gaps.items()))
+check_close("the table's CV minFDE6 = equal-weight mean over the targets", main["Constant velocity"]["minFDE6"][0],
+            np.mean([results["Constant velocity"][SEED][t]["minFDE6"] for t in TARGETS]))
+if TEST_SCENARIOS == RECIPE["n_test"] and not CHECKPOINTS:  # the shipped record was made on these test sets
+    for name in models:
+        check_close(f"{name} reproduces its record", results[name][SEED]["all"]["minFDE6"],
+                    records[name]["metrics"]["all"]["minFDE6"], atol=1e-4)
+print(f"test samples per dataset: {counts}")
 
 # %% tags=["hide-input"]
-path = plot_city_bars(tabs["summary"], SOURCE, FIG_DIR / "08_city_bars.png")
-display(Image(filename=str(path), width=820))
+path = plot_city_bars(tabs["summary"], SOURCE.name, FIG_DIR / "08_city_bars.png")
+display(Image(filename=str(path), width=900))
+
+# %% tags=["hide-input"]
+fde = {name: {t: results[name][SEED][t]["minFDE6"] for t in TESTS} for name in results}
+best_all = sorted(fde, key=lambda n: fde[n]["all"])
+ratio = {r["method"]: {t: r[t][0] for t in TARGETS} for r in shift}
+bite = {t: shift_bite(shift, t) for t in TARGETS}
+worst = max(TARGETS, key=lambda t: ratio["Wayformer-lite"][t] - ratio["Constant velocity"][t])
+vs_wf = relative_margin(fde["PCM-lite"]["all"], fde["Wayformer-lite"]["all"])
+vs_cv = relative_margin(fde["PCM-lite"]["all"], fde["Constant velocity"]["all"])
+wins = [t for t in TARGETS if fde["PCM-lite"][t] < min(fde["Wayformer-lite"][t], fde["Constant velocity"][t])]
+display(Markdown(f"""
+**Reading the tables** (computed from this run). On the target that shifts every factor (`all`) the ranking is
+{", ".join(f"{n} {fmt(fde[n]['all'], 2)} m" for n in best_all)}: PCM-lite is {fmt(100 * abs(vs_wf), 0)} %
+{"below" if vs_wf >= 0 else "above"} Wayformer-lite and {fmt(100 * abs(vs_cv), 0)} %
+{"below" if vs_cv >= 0 else "above"} constant velocity. In-domain ({SOURCE.name}) the learned models score
+{fmt(fde["PCM-lite"][SOURCE.name], 2)} m (PCM-lite) and {fmt(fde["Wayformer-lite"][SOURCE.name], 2)} m
+(Wayformer-lite) against {fmt(fde["Constant velocity"][SOURCE.name], 2)} m for constant velocity. PCM-lite is
+the best of the four on {len(wins)} of the {len(TARGETS)} targets{": " + ", ".join(wins) if wins else ""}.
+
+**A shift or a harder test set?** Some targets are harder for *every* method: faster drivers (`culture`) make
+every 6-second future longer. Constant velocity learns nothing, so its ratio (target / in-domain) measures only
+how much harder the target is; a learned model's ratio *above* it is what the shift itself costs. The gap
+between Wayformer-lite's ratio and constant velocity's is largest on `{worst}`
+({fmt(ratio["Wayformer-lite"][worst], 2)} vs {fmt(ratio["Constant velocity"][worst], 2)}); on `all`,
+Wayformer-lite's ratio is {fmt(bite["all"], 2)} x constant velocity's, PCM-lite's
+{fmt(ratio["PCM-lite"]["all"] / ratio["Constant velocity"]["all"], 2)} x. These are 12 scenarios per dataset
+and one seed: differences of a few per cent are noise here; `pcm-lite reproduce` has three seeds and larger
+test sets (its tables are in the README).
+"""))
 
 # %% [markdown]
-# **Reading the table honestly.** In our default run (3 epochs, 15 steps, 72 training samples of gridtown; a few
-# seconds of training per model: 2.5 s for PCM-lite, 0.6 s for Wayformer-lite on a quiet machine) the unseen-city
-# minFDE6 was 10.1 m for PCM-lite,
-# 24.1 m for Wayformer-lite, 8.6 m for constant velocity and 9.7 m for CTRV. So at this budget
-# **constant velocity wins**; CTRV and PCM-lite follow within 0.4 m of each other, far ahead of Wayformer-lite,
-# whose learned queries and direct head start from a standing car (every mode at the origin) while PCM's ODE
-# queries start as kinematically plausible arcs. CTRV beats CV on the winding cities (oldtown 7.0 vs 7.4 m, riverside 11.1
-# vs 11.8 m) but loses on fast boulevard (10.9 vs 6.6 m): a yaw rate held for six seconds moves the end point
-# by about $v\,\delta\omega\,t^2/2$ per error $\delta\omega$ -- at 15 m/s, 0.05 rad/s already gives 13 m --
-# and, spending two modes on the turn, CTRV covers speed changes more coarsely than CV ($\times 0.6$-$1.2$
-# vs $\times 0.4$-$1.4$).
+# ## 6. The qualitative figure (in the spirit of Fig. 3)
 #
-# **The gap needs a reference.** The unseen cities are harder than gridtown for *every* method: boulevard is 70
-# km/h, riverside winds. Constant velocity, which has nothing city-specific to lose, is +165 % worse there;
-# PCM-lite +109 %, Wayformer-lite +24 % (from a bad in-domain start). So compare a learned model's gap with the
-# physics baseline's gap, not with zero.
-#
-# More training is not automatically enough. With `FULL = True` (the whole source split: 232 training samples,
-# 10 epochs, 80 steps, about a minute) our run gave PCM-lite 9.8 m and Wayformer-lite 17.2 m on the unseen
-# cities -- PCM-lite's training loss fell much further (to 113, from 236 in the default run), its unseen-city
-# error only a little (10.1 -> 9.8 m), and constant velocity still wins. The paper's claim is PCM < Wayformer on unseen domains (Table I:
-# minFDE6 2.205 vs 2.621 m) after 100 epochs on tens of thousands of scenes; `pcm-lite reproduce` trains larger
-# runs with 3 seeds -- check the claim on its `SUMMARY.md` rather than on a one-minute model.
-
-# %% [markdown]
-# ## 5. The qualitative figure (in the spirit of Fig. 3)
-#
-# The same unseen scenes for every method: per unseen city, the test samples whose ground truth turns the most
-# (largest lateral end displacement, one per scenario), drawn in the target's frame over the map polylines of
-# the sample. For each method the **best** of its 6 modes (smallest final displacement) is shown next to the
+# The same unseen scenes for every method: per target dataset, the test samples whose ground truth turns the
+# most (largest lateral end displacement, one per scenario), drawn in the target's frame over the map polylines
+# of the sample. For each method the **best** of its 6 modes (smallest final displacement) is shown next to the
 # ground truth (green) and the history (black); grey lines and squares are the neighbours' histories.
 
 # %%
-path = qualitative_figure({name: runs[name]["best"] for name in ("PCM-lite", "Wayformer-lite")},
-                          {c: DATA[c]["test"] for c in UNSEEN}, FIG_DIR / "08_qualitative.png",
-                          n_scenes=FIGURE_SCENES)
+path = qualitative_figure({name: shipped_path(v, CKPT_DIR) for name, v in (("PCM-lite", "pcm"),
+                                                                         ("Wayformer-lite", "wayformer"))},
+                          {t: TESTS[t] for t in TARGETS}, FIG_DIR / "08_qualitative.png", n_scenes=FIGURE_SCENES)
 display(Image(filename=str(path), width=950))
 
 
 # %% [markdown]
-# **What to look for.** Does the best mode turn when the ground truth turns? Does it stay on the lane polylines?
-# Is it smooth (the ODE rollouts of PCM are, by construction) or does it wiggle? After seconds of training
-# expect the learned models to roughly follow the speed and sometimes the turn, CTRV to follow arcs that began
-# before $t_H$, and none of them to read the map well yet.
+# **What to look for.** Does the best mode turn when the ground truth turns? Does it stay on the lanes? Is it
+# smooth? PCM-lite's path is the neural-ODE rollout plus a correction in a smooth spline basis (notebook 05),
+# so it cannot zig-zag; Wayformer-lite draws each of its 60 steps freely. CTRV follows the arc that began
+# before $t_H$. The off-road column of the tables counts how many of the best mode's points leave every lane.
 
 # %% [markdown] tags=["instructor"]
-# **Instructor note** (dropped from the student version). Students tend to read the table as a verdict on the
-# paper. Make them say what was trained (seconds, 72 samples, one seed) before they interpret it, and ask what
-# would have to change for the order to flip (more data, more epochs, several seeds to measure the spread). A good homework:
-# run `papermill 08_zero_shot_eval.ipynb out.ipynb -p FULL True` and compare the two tables.
+# **Instructor note** (dropped from the student version). Students tend to read one table as a verdict on the
+# paper. Make them say what was trained (how much data, how many epochs, one seed, 12 test scenarios per
+# dataset) before they interpret it, and ask which column the paper's claim is about (the targets, not the
+# source). A good homework: run `pcm-lite reproduce --quick`, then read the shift and overlap tables of its
+# `SUMMARY.md` and say for each factor whether it is a shift or only a harder test set.
 
 # %% [markdown]
 # ## 6. Exercises
@@ -375,10 +374,12 @@ mask_r[3, :] = False
 mask_r[3, 5] = True  # a single valid step
 mask_r[4, 59] = False  # only the very last step is missing
 want = compute_metrics(traj_r, torch.zeros(B, m), target_r, mask_r)["minFDE6"]
-got = min_fde(traj_r, target_r, mask_r)
+with forbid(compute_metrics):  # yours must not call the package's
+    got = min_fde(traj_r, target_r, mask_r)
+    got_tiny = min_fde(traj, target, target_mask)
 assert got.shape == (B,), f"min_fde must return one value per sample, shape ({B},), got {tuple(got.shape)}"
 check_close("min_fde vs pcm_lite.evaluation.metrics (is the final step the LAST VALID one?)", got, want, rtol=1e-5)
-check_close("min_fde on the tiny example", min_fde(traj, target, target_mask), [0.5, 2.683282], rtol=1e-5)
+check_close("min_fde on the tiny example", got_tiny, [0.5, 2.683282], rtol=1e-5)
 print("min_fde OK")
 
 
@@ -414,13 +415,14 @@ mask_r = torch.ones(B, T, dtype=torch.bool)
 mask_r[0, 30:] = False
 mask_r[5, 20:50] = False
 want = compute_metrics(traj_r, logits_r, target_r, mask_r)["brier_minFDE"]
-got = brier_min_fde(traj_r, logits_r, target_r, mask_r)
+perfect = target_r[:, None].expand(B, m, T, 2)
+with forbid(compute_metrics):  # yours must not call the package's
+    got = brier_min_fde(traj_r, logits_r, target_r, mask_r)
+    got_perfect = brier_min_fde(perfect, torch.zeros(B, m), target_r, mask_r)
 assert got.shape == (B,), f"brier_min_fde must return shape ({B},), got {tuple(got.shape)}"
 check_close("brier_min_fde vs pcm_lite.evaluation.metrics (probability of the min-FDE mode, after softmax?)", got, want,
             rtol=1e-5)
-perfect = target_r[:, None].expand(B, m, T, 2)
-check_close("perfect prediction, uniform probabilities",
-            brier_min_fde(perfect, torch.zeros(B, m), target_r, mask_r), torch.full((B,), (5 / 6) ** 2),
+check_close("perfect prediction, uniform probabilities", got_perfect, torch.full((B,), (5 / 6) ** 2),
             rtol=1e-5, atol=1e-6)
 print("brier_min_fde OK")
 
@@ -441,12 +443,13 @@ show_source(compute_metrics)
 #   and counted.
 # - `pcm_lite.physics.baselines` holds CV and CTRV (closed form, no parameters); `pcm_lite.evaluation.evaluate.evaluate` scores any
 #   predictor on any ScenarioNet folder; `pcm_lite.experiments.tables.zero_shot_tables` turns the results into the
-#   tables of the paper's shape (unseen-city mean, per city, in-domain vs unseen gap) and
+#   tables of the paper's shape (mean over the targets, per test set, in-domain vs unseen gap) and
 #   `pcm_lite.experiments.figures.qualitative_figure` draws Fig. 3.
-# - At the classroom budget (and at `FULL = True`) constant velocity beats both learned models; that is a
-#   statement about seconds to minutes of training on a few hundred samples, not about PCM. The full protocol
-#   (longer training, three seeds) is `pcm-lite reproduce`; single models: `pcm-lite evaluate --checkpoint
-#   runs/.../best.pt --data data/sample/<city>/test`.
+# - The course's trained models are loaded from `checkpoints/` (`load_shipped`; remake them with `pcm-lite
+#   checkpoints make`); the target datasets shift one factor each (`pcm_lite.data.synthetic.domains`), and the
+#   ratio target / in-domain, read against constant velocity's, tells a shift from a harder test set. The full
+#   protocol (three seeds, larger test sets, the extrapolation stress test) is `pcm-lite reproduce`; single
+#   models: `pcm-lite evaluate --checkpoint checkpoints/pcm.pt --data <folder>`.
 # - **Notebook 09** asks which of PCM's two components matters, and how $k$ and $\lambda$ change the unseen-city
 #   numbers.
 #

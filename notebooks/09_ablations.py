@@ -64,18 +64,20 @@ from pcm_lite import paths
 from pcm_lite.config import lite
 from pcm_lite.course import SWEEP_K_GRID, SWEEP_LAMBDA_GRID, sweep_points
 from pcm_lite.data.dataset import ScenarioDataset
+from pcm_lite.data.synthetic.domains import SOURCE as SOURCE_DATASET
 from pcm_lite.data.testing import random_batch
 from pcm_lite.evaluation.evaluate import markdown_table
 from pcm_lite.evaluation.metrics import METRICS
 from pcm_lite.experiments.figures import plot_ablation, plot_sweep
 from pcm_lite.experiments.plans import ABLATION_ROWS, course_data, full_plan, quick_plan
 from pcm_lite.experiments.runs import RunRegistry, evaluate_cities
+from pcm_lite.experiments.shipped import course_test_sets, load_shipped
 from pcm_lite.experiments.tables import METRIC_COLUMNS, mean_std, relative_margin, unseen_mean
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.model.disentangle import num_invariant
 from pcm_lite.model.pcm import MODEL_VARIANTS, build_model, count_parameters
 from pcm_lite.training.loop import train
-from pcm_lite.utils import check_close, seed_everything, set_threads
+from pcm_lite.utils import check_close, forbid, seed_everything, set_threads
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (weights, intervention noise, data order)
@@ -156,14 +158,58 @@ display(Markdown("| (a) | (b) | variant | overrides | parameters | outputs in tr
 # changes the cost (the paper's inference-time comparison, Section IV-H).
 
 # %% [markdown]
-# ## 2. One configuration, end to end
+# ## 2. The ablation with trained models
+#
+# The course ships the four rows of Table III as trained lite models (`checkpoints/`, made by `pcm-lite
+# checkpoints make`: the same generated source data, seed and 20 epochs for each, so they differ only in the
+# two switches). Evaluated zero-shot on the target datasets of notebook 08 (each shifts one factor of the
+# source; `all` shifts them all), this is Table III at laptop scale with **one seed**: a difference of a few
+# per cent is within what another seed would move (the full, 3-seed table is `pcm-lite reproduce`'s).
+
+# %%
+TESTS = course_test_sets()  # {dataset: 12 generated test scenarios}, cached after the first run
+TARGETS = [t for t in TESTS if t != SOURCE_DATASET.name]
+abl_rows, abl_fde = [], {}
+for dis, ode, variant in ABLATION_ROWS:
+    model_v, cfg_v, rec = load_shipped(variant)
+    per_set = evaluate_cities(model_v, cfg_v, TESTS)
+    mean = {m: float(np.mean([per_set[t][m] for t in TARGETS])) for m in METRICS}
+    abl_fde[variant] = {t: per_set[t]["minFDE6"] for t in TESTS}
+    abl_rows.append({"a": "✓" if dis else "×", "b": "✓" if ode else "×", "variant": variant,
+                     **{m: (mean[m], 0.0) for m in METRICS}, "all": per_set["all"]["minFDE6"],
+                     "in_domain": per_set[SOURCE_DATASET.name]["minFDE6"]})
+core = [c for c in METRIC_COLUMNS if c[0] in ("minADE6", "minFDE6", "brier_minFDE", "miss_rate", "offroad_rate")]
+display(Markdown("**Table III with the shipped models: mean over the target datasets (one seed)**\n\n"
+                 + markdown_table(abl_rows, [("a", "(a)"), ("b", "(b)"), ("variant", "variant"), *core,
+                                             ("all", "minFDE6 on all"), ("in_domain", "minFDE6 in-domain")])))
+fig_path = FIG_DIR / "09_ablation_shipped.png"
+plot_ablation(abl_rows, fig_path)
+display(Image(filename=str(fig_path), width=700))
+
+# %% tags=["hide-input"]
+mean_fde = {r["variant"]: r["minFDE6"][0] for r in abl_rows}
+order = sorted(mean_fde, key=mean_fde.get)
+gain_ode = relative_margin(mean_fde["pcm_no_dis"], mean_fde["wayformer"])
+gain_dis = relative_margin(mean_fde["pcm_no_ode"], mean_fde["wayformer"])
+gain_both = relative_margin(mean_fde["pcm"], mean_fde["wayformer"])
+display(Markdown(f"""
+**Reading it** (computed from this run). Mean minFDE6 over the targets, best first:
+{", ".join(f"`{v}` {mean_fde[v]:.2f} m" for v in order)}. Against Wayformer-lite (neither component), the
+CausalODE decoder alone changes minFDE6 by {100 * -gain_ode:+.1f} %, the disentangled encoder alone by
+{100 * -gain_dis:+.1f} %, both together by {100 * -gain_both:+.1f} % (negative = lower = better). The paper's
+Table III has both components helping and the full model best; where this one-seed laptop table disagrees,
+the 3-seed table of `pcm-lite reproduce` (README) says whether the difference is larger than the seeds' spread.
+"""))
+
+# %% [markdown]
+# ## 3. One configuration, end to end
 #
 # The configuration of this run comes from the parameters cell; papermill changes them (`papermill
 # 09_ablations.ipynb out.ipynb -p K 0.2 -p RESULTS_JSON /tmp/k02.json`). Same recipe as notebooks 07-08: the
 # first `TRAIN_SCENARIOS` scenarios of the source city, `EPOCHS` epochs, `best.pt` by validation brier-minFDE on
 # held-out source scenarios. At the defaults this is **seconds** of training: one run says little about $k$ or
 # $\lambda$ -- differences between configurations at this budget are mostly noise (change `SEED` and watch them
-# move). The point here is the machinery; the numbers need the longer runs of Section 3.
+# move). The point here is the machinery; the numbers need the trained models of Section 2 and the longer runs of Section 4.
 
 # %%
 cfg_run = cfg.replace(k=K, lambda_do=LAMBDA_DO, use_disentangle=USE_DISENTANGLE, use_ode=USE_ODE)
@@ -213,7 +259,7 @@ if RESULTS_JSON:
         "RESULTS_JSON must hold exactly this run's metrics")
 
 # %% [markdown]
-# ## 3. The full tables: the papermill sweep and `pcm-lite reproduce`
+# ## 4. The full tables: the papermill sweep and `pcm-lite reproduce`
 #
 # **The sweep.** `pcm-lite course run --sweep` runs this notebook with papermill once per point -- $k$ over
 # $\{0.2, 0.4, 0.5, 0.6, 0.8\}$ at the default $\lambda$, then $\lambda$ over $\{0, 0.25, 0.5, 0.75, 1\}$ at the
@@ -341,7 +387,7 @@ if not found:
 # visible, which is the lesson.
 
 # %% [markdown]
-# ## 4. Exercises
+# ## 5. Exercises
 #
 # Each exercise has a cell for your code and a check cell below it: run both.
 
@@ -368,13 +414,14 @@ def seed_summary(per_seed):
 three = {0: {"minADE6": 1.0, "minFDE6": 2.0, "miss_rate": 0.40},
          1: {"minADE6": 1.2, "minFDE6": 2.6, "miss_rate": 0.45},
          2: {"minADE6": 0.8, "minFDE6": 2.3, "miss_rate": 0.50, "extra": 7.0}}
-got = seed_summary(three)
+with forbid(mean_std, relative_margin):  # yours must not call the package's
+    got = seed_summary(three)
+    one = seed_summary({5: {"minFDE6": 3.0}})
 assert set(got) == {"minADE6", "minFDE6", "miss_rate"}, f"only metrics in every seed, got {sorted(got)}"
 for m in got:
     want = mean_std([three[s][m] for s in three])
     check_close(f"{m} mean", got[m][0], want[0])
     check_close(f"{m} std (sample std, ddof = 1?)", got[m][1], want[1])
-one = seed_summary({5: {"minFDE6": 3.0}})
 assert one == {"minFDE6": (3.0, 0.0)}, f"a single seed has std 0.0, got {one}"
 print("seed_summary OK:", {m: f"{v[0]:.3f} ± {v[1]:.3f}" for m, v in got.items()})
 
@@ -408,11 +455,13 @@ PAPER_TABLE_IV = [  # Table IV of the paper (nuPlan -> nuScenes)
     {"k": 0.6, "minADE6": 0.972, "minFDE6": 2.439, "brier_minFDE": 3.105, "miss_rate": 0.493},
     {"k": 0.8, "minADE6": 1.012, "minFDE6": 2.560, "brier_minFDE": 3.228, "miss_rate": 0.487},
 ]
-best = best_row(PAPER_TABLE_IV, "minFDE6")
+with forbid(mean_std, relative_margin):  # yours must not call the package's
+    best = best_row(PAPER_TABLE_IV, "minFDE6")
+    best_mr = best_row(PAPER_TABLE_IV[:2], "miss_rate")
+    k02 = next(r for r in PAPER_TABLE_IV if r["k"] == 0.2)
+    gain = relative_improvement(best["minFDE6"], k02["minFDE6"])
 assert best["k"] == 0.5, f"the paper's best k for minFDE6 is 0.5, got {best.get('k')}"
-assert best_row(PAPER_TABLE_IV[:2], "miss_rate")["k"] == 0.4, "best_row must minimise the metric it is given"
-k02 = next(r for r in PAPER_TABLE_IV if r["k"] == 0.2)
-gain = relative_improvement(best["minFDE6"], k02["minFDE6"])
+assert best_mr["k"] == 0.4, "best_row must minimise the metric it is given"
 check_close("relative improvement of k = 0.5 over k = 0.2", gain, relative_margin(2.012, 2.756))
 assert 0 < gain < 1, f"a lower (better) value gives a positive share below 1, got {gain}"
 print(f"best k = {best['k']}: minFDE6 {100 * gain:.0f} % lower than at k = 0.2")
