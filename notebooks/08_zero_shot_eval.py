@@ -41,7 +41,8 @@
 #
 # **Run time**: about 15 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. The models are
-# loaded, not trained; the paper-scale version of the tables, with three seeds, is `pcm-lite reproduce`.
+# loaded, not trained; `FULL = True` evaluates them on the full reproduction's larger test sets; the tables with
+# three seeds are `pcm-lite reproduce`'s.
 
 # %%
 import math
@@ -66,6 +67,7 @@ from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, sh
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (the evaluation itself is deterministic)
+FULL: bool = False  # True: the full reproduction's test sets (40 generated scenarios per dataset)
 THREADS: int = 1  # torch CPU threads; these small models are as fast on 1 and stay fast on a busy machine
 CHECKPOINTS: str = ""  # folder of the trained models (empty: the shipped checkpoints/)
 TEST_SCENARIOS: int = 12  # generated test scenarios per dataset (the shipped models' record uses 12)
@@ -74,6 +76,8 @@ FIGURE_SCENES: int = 4  # unseen scenes in the qualitative figure
 # %%
 seed_everything(SEED)
 n_threads = set_threads(THREADS)
+if FULL:
+    TEST_SCENARIOS = 40
 FIG_DIR = paths.generated_figures_dir()  # git-ignored
 CKPT_DIR = CHECKPOINTS or None
 # {dataset: test folder}: generated in a few seconds the first time, then cached
