@@ -249,6 +249,19 @@ for name, variant in (("PCM-lite", "pcm"), ("Wayformer-lite", "wayformer")):
 # one seed here, so std = 0; `pcm-lite reproduce` runs three). Model selection (`best.pt`) looked only at
 # held-out *source* scenarios: nothing here was tuned on a target.
 
+# %% [markdown]
+# **Predict, then run.** (1) Which target will hurt *constant velocity* most, and why -- it reads no map and
+# learns nothing? (2) On the `spurious` target, should a model that leaned on the marking do better or worse
+# than in-domain?
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** (1) `culture` (and `all`, which contains it): faster drivers make every 6-second future longer,
+# so the same heading or speed error ends further away; the map and recording shifts barely touch a model that
+# uses only the last velocity (`recording` can even help it: interpolated key frames give a smoother last
+# velocity). (2) Worse: where the marking now lies on an approach without a stop, such a model brakes for
+# nothing. Whether the trained models do depends on what they learned -- the table below says, per model; a
+# ratio above constant velocity's on `spurious` is the sign.
+
 # %%
 predictors = dict(models)
 predictors["Constant velocity"] = ConstantVelocity(num_modes=cfg.model.num_modes)

@@ -166,6 +166,18 @@ display(Markdown("| (a) | (b) | variant | overrides | parameters | outputs in tr
 # source; `all` shifts them all), this is Table III at laptop scale with **one seed**: a difference of a few
 # per cent is within what another seed would move (the full, 3-seed table is `pcm-lite reproduce`'s).
 
+# %% [markdown]
+# **Predict, then run.** Which row do you expect to lose most on the `spurious` target (the marking that no
+# longer means "stop"), and which to lose least? Write your guess down before the table appears.
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** The argument of the paper: the rows *without* the disentangled encoder (`wayformer`,
+# `pcm_no_dis`) have nothing that pushes them to ignore a map feature that predicts well in the source, so they
+# should lose most there; the intervention replaces $\mathbf{Z}_M^-$ by noise during training and asks the
+# prediction not to change, which penalises leaning on it -- *if* the marking ends up in $\mathbf{Z}_M^-$
+# (notebook 04's toy shows it need not). At one seed and 12 test scenes a difference of a few per cent is noise;
+# the point is to compare the guess with the per-target numbers of `pcm-lite reproduce` (README).
+
 # %%
 TESTS = course_test_sets()  # {dataset: 12 generated test scenarios}, cached after the first run
 TARGETS = [t for t in TESTS if t != SOURCE_DATASET.name]

@@ -322,6 +322,17 @@ print(f"{len(ds)} samples from {ds.num_scenarios} scenarios in {len(databases)} 
 # < 2 m from where it was), **slow** (< 5 m/s on average), **moving**; and, for those that moved,
 # **straight** or **turning** (>= 30 degrees of heading change). Every evaluation below reports this split.
 
+# %% [markdown]
+# **Predict, then run.** Under the old rule, what share of the targets of a real recording will be stationary
+# (parked or waiting)? And which method will that share flatter: constant velocity or a learned model?
+
+# %% [markdown] tags=["instructor"]
+# **Answer.** On real city scenes a large share, often more than half of the old rule's targets: they never
+# move 2 m, because parked cars line every street and are valid for the whole recording (the table below
+# counts them for `DATA_DIR`). Constant velocity predicts a standing car perfectly (its velocity is ~0), so the share flatters it;
+# a learned model that has seen moving cars tends to set them in motion and is punished for it. That is why the
+# benchmarks take moving targets and why every evaluation here prints the motion split.
+
 # %%
 old_rule = dataclasses.replace(cfg.features, target_rule="all", anchor_stride=0)  # one window, every vehicle
 ds_old = dataset.ScenarioDataset([views[db] for db in databases], old_rule, verbose=False)
