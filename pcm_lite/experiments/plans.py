@@ -85,7 +85,7 @@ class Plan:
     feature_overrides: dict = field(default_factory=dict)
     train_overrides: dict = field(default_factory=dict)
     #: the zero-shot protocol: scenarios of the source dataset's train split and of every test split
-    n_dataset_train: int = 60
+    n_dataset_train: int = 40
     n_dataset_test: int = 12
     targets: list[str] | None = None  #: target dataset styles (None: all of domains.TARGETS)
     extrapolation_seeds: list[int] = field(default_factory=lambda: [0])  #: [] skips the stress test
@@ -118,7 +118,7 @@ class Plan:
 
 
 def quick_plan() -> Plan:
-    """``reproduce --quick``: a smoke run (a few minutes on 2 cores) on small generated datasets (60 source
+    """``reproduce --quick``: a smoke run (a few minutes on 2 cores) on small generated datasets (40 source
     training scenarios, 12 test scenarios per dataset) and the bundled cities, 1 seed, 3 sweep points each.
     Labelled quick."""
     return Plan(name="quick")
