@@ -152,7 +152,8 @@ forward and back (the lite preset: RK4 steps of 0.5 s, outputs every 0.1 s).
 # %% [markdown]
 # ## 2. The data: one source city, split by scenario
 #
-# The zero-shot protocol trains on one city only. `ScenarioDataset` reads a ScenarioNet database, cuts one
+# Here we train on one bundled city, the classroom recipe; the zero-shot protocol of notebook 08 and `pcm-lite
+# reproduce` trains on a generated source *dataset* that mixes four cities. `ScenarioDataset` reads a ScenarioNet database, cuts one
 # agent-centric sample per prediction target (notebook 01) and caches the arrays. Targets that cannot give a
 # sample are **counted, never dropped silently**: the report names every reason. On the bundled cities every
 # listed target is valid over the whole window, so nothing is skipped; to see the counter at work, ask for
@@ -628,16 +629,16 @@ print(f"onecycle_lr OK: peak {max(onecycle_lr(s, 1000, 2e-4) for s in range(1000
 #
 # - `Config` = features + model + train; `lite()` trains on a laptop, `paper()` has the paper's sizes (section 1
 #   prints both parameter counts). `build_model(name, cfg)` builds PCM or a Table III variant.
-# - The training data of the zero-shot protocol come from **one** source city; the validation split is by
-#   scenario, skips are counted in the dataset report.
+# - The training data here come from **one** bundled city (the zero-shot protocol's source dataset mixes four);
+#   the validation split is by scenario, skips are counted in the dataset report.
 # - One step = forward (two branches in training mode) -> Eq. (7) -> backward -> clip to norm 5 -> AdamW ->
 #   OneCycleLR. `pcm_lite.training.loop.train` runs it for every batch, validates each epoch (brier-minFDE picks
 #   `best.pt`), logs per step and per epoch, and resumes exactly from `last.pt`.
 # - Checkpoints hold only tensors and builtins: load them with `torch.load(..., weights_only=True)` or
 #   `pcm_lite.model.checkpoint.load_checkpoint`.
 # - At the classroom budget the model is trained for seconds: the curves fall, the numbers are far from the
-#   paper's. **Notebook 08** evaluates trained models in-domain and in the unseen cities, next to constant
-#   velocity and CTRV; **notebook 09** trains the ablations and the $k$ / $\lambda$ sweeps.
+#   paper's. **Notebook 08** evaluates the course's trained models in-domain and on datasets that differ, next
+#   to constant velocity and CTRV; **notebook 09** trains the ablations and the $k$ / $\lambda$ sweeps.
 # - From the command line: `pcm-lite train --city <city> --epochs 4 --out runs/pcm_city` (and `--resume
 #   runs/pcm_city/last.pt`).
 #

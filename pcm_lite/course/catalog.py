@@ -102,13 +102,15 @@ COURSE: tuple[Lesson, ...] = (
     Lesson(
         "08",
         "08_zero_shot_eval",
-        "Zero-shot evaluation: the four metrics, baselines, qualitative figure",
+        "Zero-shot evaluation: the four metrics, baselines, datasets that differ, qualitative figure",
         "IV-C, IV-D, IV-E, IV-G",
         (
             "evaluation.metrics",
             "physics.baselines",
             "evaluation.evaluate",
-            "experiments.plans",
+            "data.synthetic.domains",
+            "experiments.shipped",
+            "experiments.shift",
             "experiments.tables",
             "experiments.figures",
         ),
