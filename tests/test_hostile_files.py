@@ -442,8 +442,9 @@ def test_duplicate_scenario_ids_are_read_once_and_counted(db, tmp_path):
     ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
     assert len(ds) == 6 and ds.num_scenarios == 3 and ds.skipped["duplicate_scenario_id"] == 1
     assert "already read from" in ds.skipped_files[0]["message"]
-    twice = ScenarioDataset([db, db], FeatureConfig(), verbose=False)  # one folder given twice
-    assert len(twice) == 6 and twice.skipped["duplicate_scenario_id"] == 5  # 1 + all 4 again
+    # one folder given twice (or reached twice from a parent) is one database, read once
+    twice = ScenarioDataset([db, db], FeatureConfig(), verbose=False)
+    assert len(twice) == 6 and twice.num_scenarios == 3 and twice.skipped["duplicate_scenario_id"] == 1
 
 
 # ------------------------------------------------------------------------------------ malformed fields
