@@ -40,7 +40,7 @@
 # width 200 with 3 layers, dopri5) of *A Generalizable Physics-guided Causal Model for Trajectory Prediction in
 # Autonomous Driving* (arXiv 2602.13936, ICRA 2026).
 #
-# **Run time**: about 21 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 13 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL = True`:
 # about 8 minutes.
 

@@ -40,7 +40,7 @@
 # arXiv 2602.13936 (ICRA 2026): Section III-E (Objective function), Eq. (5), (6), (7); Section IV-C (metrics).
 # Implementation details follow UniTraj / MTR, which the paper builds on.
 #
-# **Run time**: about 13 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 9 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 
 # %%

@@ -37,7 +37,7 @@
 # arXiv 2602.13936 (ICRA 2026): Section IV-B (implementation details: AdamW, OneCycleLR, 100 epochs) and the
 # objective Eq. (7) of Section III-E.
 #
-# **Run time**: about 17 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 10 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL = True`
 # trains on the whole source split for 10 epochs (about a minute).
 

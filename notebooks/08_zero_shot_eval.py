@@ -39,7 +39,7 @@
 # arXiv 2602.13936 (ICRA 2026): Section IV-C (metrics), IV-D (baselines), IV-E (Tables I-II), IV-G
 # (qualitative examples, Fig. 3).
 #
-# **Run time**: about 15 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. The models are
 # loaded, not trained; `FULL = True` evaluates them on the full reproduction's larger test sets; the tables with
 # three seeds are `pcm-lite reproduce`'s.
