@@ -125,13 +125,13 @@ def quick_plan() -> Plan:
 
 
 def full_plan() -> Plan:
-    """``reproduce`` (<= 60 min on 2 cores): a larger generated source city (400 training scenarios, about
-    4,200 samples) and 30 test scenarios per city, 20 epochs, 3 seeds for the zero-shot table and the
-    ablation, every sweep point of the paper (1 seed). 20 distinct training runs (14 of them with the ODE).
+    """``reproduce`` (about an hour on 2 cores): 400 generated source-dataset scenarios (3,681 samples) and
+    40 test scenarios per dataset, 20 epochs, 3 seeds for the zero-shot tables and the ablation, every sweep
+    point of the paper (1 seed), and the one-city extrapolation test (1 seed). 22 distinct training runs.
 
-    Why 400 x 20 and not the 100 x 10 of the first version: with 4x the data and 8x the steps both learned
-    models improve on every city (PCM-lite seed 0 unseen minFDE6 7.98 -> 7.10 m, Wayformer-lite 10.74 ->
-    7.76 m); the run then takes about 40 minutes on 2 cores instead of 9."""
+    Measured on 2 cores: the zero-shot part with the extrapolation test (8 runs) took 2,083 s at a load that
+    fell from 7 to 1, the ablation's 6 more runs 575 s at load ~3; the sweeps' 8 runs were not timed in the
+    same call."""
     return Plan(
         name="full",
         seeds=[0, 1, 2],

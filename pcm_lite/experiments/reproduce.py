@@ -242,9 +242,12 @@ def reproduce(
         viz_results.plot_sweep(rows, param, fig_dir / f"{stem}.png", noise=seed_noise(tabs["summary"]))
     walls["tables"] = time.perf_counter() - t - walls["baselines"]
 
+    n_extra = 0  # training runs of the extrapolation test
     if plan.extrapolation_seeds and plan.data != "folders" and "extrapolation" not in skip:
         t = time.perf_counter()
-        written.update(extrapolation_tables(plan, out_dir, jobs, progress, quick_note))
+        extra = extrapolation_tables(plan, out_dir, jobs, progress, quick_note)
+        n_extra = extra.pop("_runs")
+        written.update(extra)
         walls["extrapolation"] = time.perf_counter() - t
 
     if real:  # real folders as unseen domains of every zero-shot model and baseline
@@ -279,7 +282,7 @@ def reproduce(
 
     walls["total"] = time.perf_counter() - t_start
     machine = machine_info(load_start)
-    closing = closing_note(plan, headline, walls, len(reg.specs), out_dir / "SUMMARY.md")
+    closing = closing_note(plan, headline, walls, len(reg.specs) + n_extra, out_dir / "SUMMARY.md")
     summary = write_summary(plan, source, data, reg, written, headline, walls, out_dir, fig_dir, counts,
                             closing=closing, machine=machine)
     return {
@@ -290,7 +293,7 @@ def reproduce(
         "files": {k: v["markdown"] for k, v in written.items()},
         "summary": summary,
         "source": source,
-        "runs": len(reg.specs),
+        "runs": len(reg.specs) + n_extra,
         "tables": tabs,
     }
 
@@ -300,7 +303,7 @@ def extrapolation_tables(plan: Plan, out_dir: Path, jobs: int = 1, progress: boo
     """The secondary stress test: PCM-lite and Wayformer-lite trained on one city (``plan.source``, default
     ``gridtown``) and tested on the other cities, over ``plan.extrapolation_seeds``. It asks for curves and
     turns the source never shows (extrapolation), not for a dataset shift. Returns :func:`write_table`'s
-    dicts.
+    dicts and, under ``"_runs"``, the number of training runs it needed.
     """
     data = prepare_data(plan, out_dir / "_data" if plan.name == "tiny" else None)
     source = plan.source or next(iter(data))
@@ -314,6 +317,7 @@ def extrapolation_tables(plan: Plan, out_dir: Path, jobs: int = 1, progress: boo
     unseen = [c for c in data if c != source]
     cols = [("method", "Method")] + [(c, f"{c}{' (in-domain)' if c == source else ''}") for c in data]
     return {
+        "_runs": len(reg.specs),
         "extrapolation": write_table(
             tabs["main"], [("method", "Method"), *METRIC_COLUMNS, ("seeds", "seeds")], out_dir,
             "extrapolation",
@@ -440,7 +444,7 @@ def closing_note(plan: Plan, headline: dict, walls: dict, n_runs: int, summary_p
                 "runs end to end. With this little training the learned models are far from converged, and "
                 "constant velocity, which needs no training, can beat them; the numbers say nothing about "
                 f"which method is better. Here: {nums}. The comparison needs the full run, "
-                "`pcm-lite reproduce` (about 40 minutes on 2 cores; its results are in the README).")
+                "`pcm-lite reproduce` (about an hour on 2 cores; its results are in the README).")
     return f"{text}\nTables, figures and wall times: {summary_path}"
 
 
