@@ -63,6 +63,7 @@ from torch.utils.data import Dataset
 
 from pcm_lite.config import FeatureConfig
 from pcm_lite.data.dataset import FIELDS, ScenarioDataset, field_shapes
+from pcm_lite.data.motion import motion_labels
 
 #: The ``format`` written into ``index.json``; bump when the layout changes.
 FORMAT = "pcm-lite-shards-1"
@@ -71,9 +72,6 @@ INDEX_DTYPE = np.dtype([("shard", "<i4"), ("offset", "<i4"), ("scenario", "<i4")
 #: Motion categories of a sample's ground-truth future (the index's ``category``; :func:`motion_category`).
 MOTION_CATEGORIES: tuple[str, ...] = ("unknown", "stationary", "slow_straight", "slow_turning",
                                       "moving_straight", "moving_turning")
-STATIONARY_M = 2.0  #: metres: a future ending closer than this to the position at t_H is ``stationary``
-SLOW_MPS = 5.0  #: m/s: below this mean future speed a target that moved is ``slow``, else ``moving``
-TURN_DEG = 30.0  #: degrees: a heading change at least this large is ``turning``, else ``straight``
 _EXTRA = ("category", "scenario")  # per-sample arrays of a shard besides FIELDS
 
 
@@ -93,32 +91,11 @@ class CacheError(ValueError):
 def motion_category(target: np.ndarray, target_mask: np.ndarray, dt: float = 0.1) -> np.ndarray:
     """Index into :data:`MOTION_CATEGORIES` of each future ``target`` (N, T, 2) with ``target_mask`` (N, T).
 
-    The speed and path classes of the evaluation's motion split (:mod:`pcm_lite.evaluation.motion`, the
-    same thresholds): ``stationary`` when the last valid future position lies within :data:`STATIONARY_M` of
-    the origin (the target at t_H); else ``slow`` below a mean speed of :data:`SLOW_MPS` (displacement over
-    the observed future's duration, steps of ``dt`` s), ``moving`` above; ``turning`` when the last valid
-    future step points :data:`TURN_DEG` or more away from the heading at t_H (the frame's +x axis), else
-    ``straight``. No valid future step: ``unknown``.
+    The speed and path classes of :func:`pcm_lite.data.motion.motion_labels` (the evaluation's motion split,
+    its thresholds) joined: ``stationary`` and ``unknown`` alone, else ``<slow|moving>_<straight|turning>``.
     """
-    t = np.asarray(target, dtype=np.float64)  # (N, T, 2)
-    m = np.asarray(target_mask, dtype=bool)  # (N, T)
-    N, T = m.shape
-    has = m.any(1)  # (N,)
-    last = T - 1 - np.argmax(m[:, ::-1], axis=1)  # (N,) last valid step
-    end = t[np.arange(N), last]  # (N, 2)
-    disp = np.hypot(end[:, 0], end[:, 1])  # (N,) metres from the origin
-    speed = disp / ((last + 1) * dt)  # (N,) mean m/s over the observed future
-    ok = m[:, 1:] & m[:, :-1]  # (N, T - 1) both ends of a step valid
-    if T > 1:
-        seg_at = T - 2 - np.argmax(ok[:, ::-1], axis=1)  # (N,) last valid step
-        seg = np.where(ok.any(1)[:, None], np.diff(t, axis=1)[np.arange(N), seg_at], end)  # (N, 2)
-    else:
-        seg = end
-    turning = np.degrees(np.abs(np.arctan2(seg[:, 1], seg[:, 0]))) >= TURN_DEG  # (N,)
-    names = np.where(speed < SLOW_MPS, "slow", "moving").astype(object) + \
-        np.where(turning, "_turning", "_straight").astype(object)
-    names[disp < STATIONARY_M] = "stationary"
-    names[~has] = "unknown"
+    speed, path = motion_labels(target, target_mask, dt)  # (N,) each
+    names = [s if s in ("unknown", "stationary") else f"{s}_{p}" for s, p in zip(speed, path)]
     return np.array([MOTION_CATEGORIES.index(n) for n in names], dtype=np.int8)
 
 
