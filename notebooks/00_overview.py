@@ -352,7 +352,7 @@ assert Z_M_do.shape == Z_M.shape, f"the intervention keeps the shape (P, d), got
 # | 05 | [CausalODE decoder: rollouts as queries, attention maps](05_causal_ode_decoder.ipynb) | III-D, Eq. (3)-(4) | `model.decoder`, `model.pcm` |
 # | 06 | [GMM loss: bivariate Gaussian NLL, winner-takes-all, stability](06_gmm_loss.ipynb) | III-E, Eq. (6)-(7) | `model.losses` |
 # | 07 | [Training PCM on a source city: loss curves, checkpoints](07_training.ipynb) | IV-B | `model.pcm`, `training.loop`, `model.checkpoint`, `data.dataset` |
-# | 08 | [Zero-shot evaluation: the four metrics, baselines, qualitative figure](08_zero_shot_eval.ipynb) | IV-C, IV-D, IV-E, IV-G | `evaluation.metrics`, `physics.baselines`, `evaluation.evaluate`, `experiments.plans`, `experiments.tables`, `experiments.figures` |
+# | 08 | [Zero-shot evaluation: the four metrics, baselines, datasets that differ, qualitative figure](08_zero_shot_eval.ipynb) | IV-C, IV-D, IV-E, IV-G | `evaluation.metrics`, `physics.baselines`, `evaluation.evaluate`, `data.synthetic.domains`, `experiments.shipped`, `experiments.shift`, `experiments.tables`, `experiments.figures` |
 # | 09 | [Ablations and sensitivity: the two components, k and lambda (papermill sweep)](09_ablations.ipynb) | IV-F (ablation and k tables, lambda figure) | `model.pcm`, `training.loop`, `evaluation.evaluate`, `experiments.runs`, `course` |
 # | 10 | [Your own ScenarioNet data: conversion, the pipeline on DATA_DIR](10_your_own_data.ipynb) | IV-A | `data.scenarionet`, `data.dataset`, `evaluation.evaluate` |
 

@@ -37,7 +37,9 @@ def test_every_variant_ships_small():
 @pytest.mark.parametrize("variant", list(SHIPPED))
 def test_reload_reproduces_recorded_metrics(variant):
     res = verify_shipped(variant)
-    assert res["ok"], f"{variant}: largest difference {res['max_abs_diff']:.2e} > {TOLERANCE}"
+    assert res["ok"], (f"{variant}: largest difference {res['max_abs_diff']:.2e} ({res['worst']}; tolerance "
+                       f"{TOLERANCE}), jerk/curvature rate {res['max_rel_diff']:.1e} relative")
+    assert res["max_abs_diff"] <= TOLERANCE  # minADE6, minFDE6, brier, miss rate, off-road: to 1e-4
 
 
 def test_trained_pcm_beats_its_untrained_self():
@@ -76,6 +78,26 @@ def test_truncated_or_changed_file_is_refused(tmp_path):
     (folder / "pcm.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="not a readable JSON record"):
         load_shipped("pcm", folder)
+
+
+def test_verify_notices_a_changed_record(tmp_path, capsys):
+    """A record off by 2e-4 in minFDE6, or by 5 % in jerk, does not verify; the CLI names the mismatch."""
+    folder = _copy(tmp_path)
+    rec = json.loads((folder / "pcm.json").read_text())
+    rec["metrics"] = {"source": rec["metrics"]["source"]}  # one test set keeps it quick
+    good = dict(rec["metrics"]["source"])
+    for key, value in (("minFDE6", good["minFDE6"] + 2e-4), ("jerk_p95", good["jerk_p95"] * 1.05)):
+        rec["metrics"]["source"] = {**good, key: value}
+        (folder / "pcm.json").write_text(json.dumps(rec))
+        res = verify_shipped("pcm", folder)
+        assert not res["ok"], key
+        assert res["worst"] == "source/minFDE6" if key == "minFDE6" else res["max_rel_diff"] > 0.04
+    assert main(["checkpoints", "verify", "--variants", "pcm", "--out", str(folder)]) == 2
+    captured = capsys.readouterr()
+    assert "MISMATCH" in captured.out and "did not reproduce" in captured.err
+    rec["metrics"]["source"] = good
+    (folder / "pcm.json").write_text(json.dumps(rec))
+    assert verify_shipped("pcm", folder)["ok"]
 
 
 def test_cli_list_and_errors(tmp_path, capsys):

@@ -10,7 +10,15 @@ from __future__ import annotations
 import argparse
 
 from pcm_lite.cli.common import CLIError, positive_int
-from pcm_lite.experiments.shipped import RECIPE, SHIPPED, TOLERANCE, make_shipped, read_record, verify_shipped
+from pcm_lite.experiments.shipped import (
+    DIFFERENCE_RTOL,
+    RECIPE,
+    SHIPPED,
+    TOLERANCE,
+    make_shipped,
+    read_record,
+    verify_shipped,
+)
 
 HELP = "make, verify or list the trained lite models that ship in checkpoints/"
 
@@ -47,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
         res = verify_shipped(v, args.out)
         status = "OK" if res["ok"] else "MISMATCH"
         print(f"{SHIPPED[v]:<22} {status}: largest metric difference {res['max_abs_diff']:.2e} "
-              f"(tolerance {TOLERANCE:.0e}) on {len(res['metrics'])} test sets")
+              f"({res['worst']}; tolerance {TOLERANCE:.0e}), jerk and curvature rate "
+              f"{res['max_rel_diff']:.1e} relative (tolerance {DIFFERENCE_RTOL:.0e}) on "
+              f"{len(res['metrics'])} test sets")
         if not res["ok"]:
             failed.append(v)
     if failed:

@@ -43,7 +43,12 @@ assert {LEARNED["PCM-lite"], LEARNED["Wayformer-lite"]} <= set(SHIPPED)
 #: source dataset, generator seed 1000), training seed 0, 20 epochs of the lite preset
 RECIPE: dict[str, int] = {"n_train": 400, "data_seed": 1000, "seed": 0, "epochs": 20, "n_test": 12}
 REMAKE = "pcm-lite checkpoints make"  #: the one command that remakes every shipped file
-TOLERANCE = 1e-4  #: |recorded - re-evaluated| allowed for every metric
+TOLERANCE = 1e-4  #: |recorded - re-evaluated| allowed for every metric but the finite-difference ones
+#: Jerk and curvature rate are third and second differences of float32 positions over dt = 0.1 s: they
+#: multiply the positions' rounding (~4e-6 m at 50 m) by up to 8 / dt^3 = 8,000. Re-evaluated on another
+#: machine, PCM-lite's jerk p95 moved by 4e-4 relative while its position metrics agreed to ~1e-7.
+DIFFERENCE_METRICS = frozenset({"jerk_p95", "gt_jerk_p95", "curvrate_p95", "gt_curvrate_p95"})
+DIFFERENCE_RTOL = 1e-2  #: |recorded - re-evaluated| / |recorded| allowed for :data:`DIFFERENCE_METRICS`
 
 
 def recipe_plan(n_test: int | None = None) -> Plan:
@@ -114,19 +119,29 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
                    tests: dict[str, Path] | None = None) -> dict:
     """Re-evaluate a shipped model on the course's test sets and compare with its record.
 
-    Returns ``{"max_abs_diff": float, "ok": bool, "metrics": {dataset: {metric: value}}}``; ``ok`` when every
-    recorded metric is reproduced within :data:`TOLERANCE`.
+    Returns ``{"max_abs_diff": float, "max_rel_diff": float, "worst": "dataset/metric", "ok": bool,
+    "metrics": {dataset: {metric: value}}}``; ``ok`` when every recorded metric is reproduced within
+    :data:`TOLERANCE` (absolute), the finite-difference ones (:data:`DIFFERENCE_METRICS`, reported in
+    ``max_rel_diff``) within :data:`DIFFERENCE_RTOL` (relative).
     """
     model, cfg, record = load_shipped(variant, folder)
     tests = tests or course_test_sets([t for t in record["metrics"]])
     now = evaluate_cities(model, cfg, {t: tests[t] for t in record["metrics"] if t in tests})
-    worst = 0.0
+    worst, worst_rel, where, ok = 0.0, 0.0, "", set(now) == set(record["metrics"])
     for t, rec in record["metrics"].items():
         for k, v in rec.items():
-            if t in now and isinstance(v, (int, float)) and math.isfinite(v):
-                worst = max(worst, abs(float(now[t][k]) - float(v)))
-    return {"max_abs_diff": worst, "ok": worst <= TOLERANCE and set(now) == set(record["metrics"]),
-            "metrics": now}
+            if t not in now or not isinstance(v, (int, float)) or not math.isfinite(v):
+                continue
+            diff = abs(float(now[t][k]) - float(v))
+            if k in DIFFERENCE_METRICS:
+                rel = diff / max(abs(float(v)), 1e-12)
+                ok &= rel <= DIFFERENCE_RTOL
+                worst_rel = max(worst_rel, rel)
+            else:
+                ok &= diff <= TOLERANCE
+                if diff >= worst:
+                    worst, where = diff, f"{t}/{k}"
+    return {"max_abs_diff": worst, "max_rel_diff": worst_rel, "worst": where, "ok": bool(ok), "metrics": now}
 
 
 def _finished(run_dir: Path) -> bool:
