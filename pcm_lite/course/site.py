@@ -194,6 +194,7 @@ exclude_patterns = ["_build", "**.ipynb_checkpoints"]
 nb_execution_mode = "off"
 nb_ipywidgets_js = {{}}
 myst_enable_extensions = ["dollarmath", "amsmath"]
+nb_render_markdown_format = "myst"  # Markdown printed by a cell typesets its $math$ too
 myst_heading_anchors = 3
 html_theme = "sphinx_book_theme"
 html_title = project
