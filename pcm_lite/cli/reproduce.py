@@ -1,12 +1,12 @@
 """``pcm-lite reproduce``: the paper's experiments at laptop scale, in one command (the main job).
 
- Trains every model the tables need (shared where the
-configuration is identical), runs the zero-shot table, the ablation, the k and lambda sensitivities, the
-latency table and the qualitative figure, and writes markdown + CSV tables, figures and ``SUMMARY.md`` to
-``--out``::
+Trains every model the tables need (shared where the configuration is identical), runs the zero-shot tables
+(one source dataset, one target dataset per factor, and the one-city extrapolation test), the ablation, the
+k and lambda sensitivities, the latency table and the qualitative figure, and writes markdown + CSV tables,
+figures and ``SUMMARY.md`` to ``--out``::
 
-    pcm-lite reproduce --quick          # about 1-2 min on 2 cores: bundled data, 1 seed, a smoke run
-    pcm-lite reproduce                  # <= 60 min on 2 cores: larger generated cities, 3 seeds
+    pcm-lite reproduce --quick          # ~1 min on 2 cores: small generated datasets, 1 seed, a smoke run
+    pcm-lite reproduce                  # ~1 h on 2 cores: 400 source scenarios, 3 seeds
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Scale, seeds, source city and output options."""
     scale = parser.add_mutually_exclusive_group()
     scale.add_argument("--quick", action="store_true",
-                       help="a smoke run of every experiment (1 seed, bundled data; 1-2 min on 2 cores)")
+                       help="a smoke run of every experiment (1 seed, small generated datasets; "
+                            "about 1 min on 2 cores)")
     scale.add_argument(
         "--tiny", action="store_true", help="a seconds-long smoke run for tests (meaningless numbers)"
     )
