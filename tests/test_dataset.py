@@ -183,7 +183,8 @@ def test_real_waymo_folders(real_dir):
     assert torch.all(b.target[~b.target_mask] == 0)
     assert torch.all(b.target_mask.sum(1) >= 10) and b.map_mask.any(dim=(1, 2)).all()
     assert {m["dataset"] for m in ds.meta} == {"waymo"}
-    anchors = {f.name: {m["anchor"] for m in ds.meta if Path(m["source"]).parent.name == f.name} for f in folders}
+    anchors = {f.name: {m["anchor"] for m in ds.meta if Path(m["source"]).parent.name == f.name}
+               for f in folders}
     assert anchors["waymo-metadrive-assets"] == {20}  # tracks_to_predict: the file's one window
     for name in ("waymo-scenarionet-overpass", "waymo-trafficgen-20s"):  # 20 s files: a window every 1 s
         assert len(anchors[name]) >= 10 and anchors[name] <= set(range(20, 140, 10)), (name, anchors[name])
