@@ -125,13 +125,14 @@ def quick_plan() -> Plan:
 
 
 def full_plan() -> Plan:
-    """``reproduce`` (about an hour on 2 cores): 400 generated source-dataset scenarios (3,681 samples) and
-    40 test scenarios per dataset, 20 epochs, 3 seeds for the zero-shot tables and the ablation, every sweep
-    point of the paper (1 seed), and the one-city extrapolation test (1 seed). 22 distinct training runs.
+    """``reproduce`` (about 1.5 h on 2 cores; ``--skip k lambda`` about an hour): 400 generated source-dataset
+    scenarios (3,681 samples) and 40 test scenarios per dataset, 20 epochs, 3 seeds for the zero-shot tables
+    and the ablation, every sweep point of the paper (1 seed), and the one-city extrapolation test (1 seed).
+    22 distinct training runs.
 
-    Measured on 2 cores: the zero-shot part with the extrapolation test (8 runs) took 2,083 s at a load that
-    fell from 7 to 1, the ablation's 6 more runs 575 s at load ~3; the sweeps' 8 runs were not timed in the
-    same call."""
+    Measured in one call on 2 cores (load ~2): the zero-shot tables' and the ablation's 12 runs, data
+    generation included, finished after 51 min; the first 6 of the sweeps' 8 runs took 31 min more (about
+    10 min per run, 2 at a time)."""
     return Plan(
         name="full",
         seeds=[0, 1, 2],
