@@ -1,18 +1,9 @@
 """The motion split of an evaluation: how the targets move in their ground-truth future, and each class's
 metrics, so that parked cars can neither hide nor dominate a number.
 
-The labels themselves (:func:`motion_labels`) are defined in :mod:`pcm_lite.data.motion`. Every sample gets
-two labels from its future ``target`` (T, 2) in its own frame (origin: the target at t_H,
-+x: its heading then) and ``target_mask`` (T,):
-
-* **speed class**: ``stationary`` -- the last valid future position lies within :data:`STATIONARY_M` (2 m) of
-  the origin (the threshold below which the benchmarks drop targets, see
-  ``FeatureConfig.min_target_motion``); ``slow`` -- it moved more, at a mean speed (displacement over the
-  observed future's duration) below :data:`SLOW_MPS` (5 m/s = 18 km/h: queues, junction crawls, parking
-  manoeuvres); ``moving`` -- faster. A sample without a valid future step is ``unknown``.
-* **path class** (slow and moving samples): ``turning`` when the direction of the last valid future step
-  differs from the heading at t_H by at least :data:`TURN_DEG` (30 degrees, the Waymo Open Dataset's bound for
-  a straight trajectory), else ``straight``; stationary ones get ``-``.
+The labels themselves (:func:`motion_labels`: a speed class ``stationary`` / ``slow`` / ``moving`` and a path
+class ``straight`` / ``turning`` per sample, from its future ``target`` (T, 2) and ``target_mask`` (T,)) and
+their thresholds are defined, once, in :mod:`pcm_lite.data.motion`, which the preprocessing cache uses too.
 
 :func:`motion_table` gives the sample-weighted metrics per class (``n`` and ``share`` of the samples scored);
 :func:`motion_markdown` the table that ``pcm-lite evaluate`` prints.
