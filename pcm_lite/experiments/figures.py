@@ -184,7 +184,7 @@ def plot_ablation(rows: list[dict], path=None, metric: str = "minFDE6"):
 
 
 def plot_sweep(rows: list[dict], param: str, path=None, noise: dict | None = None):
-    """minADE6 and minFDE6 (mean over the unseen test sets) against the swept ``param`` (k: Table IV, lambda: Fig. 4).
+    """minADE6 and minFDE6 (unseen-set mean) against the swept ``param`` (k: Table IV, lambda: Fig. 4).
 
     The value axes start at 0 m, so a change is drawn against the whole error. Where the sweep has several
     seeds, a band shows ± std per point. ``noise``: ``{metric: (mean, std, n_seeds)}`` of the default model
