@@ -19,6 +19,7 @@ from conftest import make_tiny_raw_scenario
 
 from pcm_lite.cli.main import main
 from pcm_lite.data.scenarionet import write_dataset
+from pcm_lite.outputs import MARKER
 
 REPO = Path(__file__).resolve().parents[1]
 #: Wayformer-lite for the comparison with one process: PCM's intervened branch scores a Gaussian draw whose
@@ -93,7 +94,7 @@ def test_two_processes_train_like_one_at_the_same_global_batch(tmp_path):
 
     # rank 0 alone wrote the run folder, and printed
     names = sorted(x.name for x in (tmp_path / "ddp" / "cli").iterdir())
-    assert names == ["best.pt", "history.json", "last.pt", "train_log.csv"]
+    assert names == [MARKER, "best.pt", "history.json", "last.pt", "train_log.csv"]  # the marker: train's
     assert p.stdout.count("checkpoints:") == 1
 
     # resumed under DDP == uninterrupted under DDP

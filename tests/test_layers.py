@@ -1,7 +1,8 @@
 """The package's layers: imports at module top, no import cycle, nothing pointing back up.
 
-Layers, bottom to top: core (config, paths, utils) -> data -> physics -> model -> evaluation -> training ->
-bench -> experiments -> course -> cli. A module may import from its own layer and the layers below it.
+Layers, bottom to top: core (config, paths, utils, outputs) -> data -> physics -> model -> evaluation ->
+training -> bench -> experiments -> course -> cli. A module may import from its own layer and the layers
+below it.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1] / "pcm_lite"
 LAYERS = (
     "core", "data", "physics", "model", "evaluation", "training", "bench", "experiments", "course", "cli",
 )
-CORE = {"config", "paths", "utils", "__init__"}
+CORE = {"config", "paths", "utils", "outputs", "__init__"}
 
 
 def module_name(path: Path) -> str:

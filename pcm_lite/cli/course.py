@@ -103,6 +103,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     common(p)
     p.add_argument("--out", default="site", help="output folder of the HTML site (default: site)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into an --out folder that course site did not make (replaces only same-named files)",
+    )
     p.add_argument("--instructor", action="store_true", help="keep solutions and instructor notes")
     p.add_argument("--cache", default=None, help="cache of executed notebooks (default: .cache/site)")
     p.add_argument(
@@ -120,7 +125,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _site(args: argparse.Namespace, nbs: list[Path]) -> int:
     """``course site``: build, then optionally check in the browser."""
-    report = site.build_site(args.out, instructor=args.instructor, cache=args.cache, notebooks=nbs)
+    report = site.build_site(args.out, instructor=args.instructor, cache=args.cache, notebooks=nbs,
+                             force=args.force)
     print(report.summary())
     if not args.check:
         return 0

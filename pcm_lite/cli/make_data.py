@@ -5,7 +5,12 @@ Examples::
     pcm-lite make-data --city gridtown --n 200 --seed 0 --out /tmp/grid_train
     pcm-lite make-data --city all --n 50 --seed 7 --split test --out /tmp/cities   # /tmp/cities/<city>
     pcm-lite make-data --dataset recording --n 40 --seed 1001 --split test --out /tmp/rec   # a target dataset
+    pcm-lite make-data --city gridtown --n 100 --seed 1 --out /tmp/grid_train   # adds 100 more scenes
     pcm-lite make-data --sample                                                     # data/sample, exactly
+
+An --out folder that exists must be empty or a database that make-data wrote (it then adds the new scenarios
+to it, and refuses a scenario file it already holds); --force writes into any folder, adding to the database
+there and overwriting only scenario files of the same name.
 """
 
 from __future__ import annotations
@@ -18,9 +23,11 @@ from pcm_lite.cli.common import CLIError, positive_int
 from pcm_lite.data.scenarionet import write_dataset
 from pcm_lite.data.synthetic import CITIES, DATASETS, generate_many, make_styled_dataset
 from pcm_lite.data.synthetic.sample import make_sample
+from pcm_lite.outputs import check_output, claim_output
 from pcm_lite.paths import sample_dir
 
 HELP = "generate synthetic multi-city ScenarioNet databases (or regenerate data/sample with --sample)"
+COMMAND = "make-data"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,14 +59,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="regenerate data/sample (every city, train and test, checksums, README)",
     )
+    parser.add_argument("--force", action="store_true",
+                        help="write into an --out folder that make-data did not make, and overwrite scenario "
+                             "files of the same name (nothing else is replaced)")
     parser.add_argument("--jobs", type=positive_int, default=1,
                         help="worker processes (same output for any value)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def write_city(out: Path, city: str, n: int, seed: int, split: str, jobs: int, progress: bool) -> list[str]:
+def write_city(out: Path, city: str, n: int, seed: int, split: str, jobs: int, progress: bool,
+               force: bool = False) -> list[str]:
     """Generate ``n`` scenarios of ``city`` into the database ``out``; the progress bar is labelled with
-    ``out``'s name (what the user named), the city and split in brackets."""
+    ``out``'s name (what the user named), the city and split in brackets. ``out`` is claimed first
+    (:func:`pcm_lite.outputs.claim_output`); a database already there is added to."""
+    claim = claim_output(out, COMMAND, force)
     tasks = [(city, int(seed), i, split) for i in range(n)]
     scenarios = generate_many(tasks, jobs=jobs)
     if progress:
@@ -67,7 +80,7 @@ def write_city(out: Path, city: str, n: int, seed: int, split: str, jobs: int, p
 
         scenarios = tqdm(scenarios, total=n, desc=f"{out.name or out} ({city}, {split})", unit="scn",
                          leave=False)
-    return write_dataset(out, scenarios)
+    return write_dataset(out, scenarios, add=not claim.fresh, overwrite=force)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,8 +103,10 @@ def run(args: argparse.Namespace) -> int:
         if missing:
             raise CLIError(f"{', '.join(missing)} required with --dataset",
                            f"e.g. pcm-lite make-data --dataset {args.dataset} --n 40 --out DIR")
+        claim = claim_output(args.out, COMMAND, args.force)
         files = make_styled_dataset(args.out, args.dataset, args.n, args.seed, split=args.split,
-                                    progress=progress, jobs=args.jobs)
+                                    progress=progress, jobs=args.jobs, add=not claim.fresh,
+                                    overwrite=args.force)
         dt = time.perf_counter() - t0
         print(f"{args.dataset}: {len(files)} scenarios -> {args.out} in {dt:.1f} s")
         return 0
@@ -101,10 +116,14 @@ def run(args: argparse.Namespace) -> int:
                        f"e.g. pcm-lite make-data --city {next(iter(CITIES))} --n 50 --out DIR; "
                        f"cities: {', '.join(CITIES)}, all")
     cities = list(CITIES) if args.city == "all" else [args.city]
+    outs = {city: Path(args.out) / city if args.city == "all" else Path(args.out) for city in cities}
+    if args.city == "all" and Path(args.out).exists() and not Path(args.out).is_dir():
+        check_output(args.out, COMMAND)  # a file: refused
+    for out in outs.values():  # every folder is checked before anything is written
+        check_output(out, COMMAND, args.force)
     total = 0
-    for city in cities:
-        out = Path(args.out) / city if args.city == "all" else Path(args.out)
-        files = write_city(out, city, args.n, args.seed, args.split, args.jobs, progress)
+    for city, out in outs.items():
+        files = write_city(out, city, args.n, args.seed, args.split, args.jobs, progress, args.force)
         total += len(files)
         print(f"{city}: {len(files)} scenarios -> {out}")
     dt = time.perf_counter() - t0

@@ -6,7 +6,8 @@
     pcm-lite train --data /cache/nuscenes_train --config paper     # any --data takes the cache folder
 
 Run it again after a crash, a kill or a change to the data or the config: it keeps every shard that is
-still right and rebuilds only the others (:mod:`pcm_lite.data.preprocess`).
+still right and rebuilds only the others (:mod:`pcm_lite.data.preprocess`). ``--out`` must be new, empty or
+a cache folder; ``--force`` writes into another folder, deleting nothing that is not the cache's own.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="lite", choices=sorted(PRESETS),
                         help="feature sizes: the preset whose features to cut (the training --config must "
                              "match)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into a non-empty --out folder that is not a cache (only the cache's own "
+                             "files are replaced)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -44,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = get_config(args.config).features
     t0 = time.perf_counter()
     res = preprocess(folders, args.out, cfg, workers=args.workers, shard_size=args.shard_size,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, force=args.force)
     dt = time.perf_counter() - t0
     ds = ShardDataset(res["out"], cfg, verbose=False)
     print(ds.report())

@@ -4,19 +4,26 @@
 
     pcm-lite train --city <city> --epochs 4 --out runs/pcm_city     # bundled data/sample/<city>/train
     pcm-lite train --data /path/to/scenarionet_db --model wayformer --out runs/wf
-    pcm-lite train --resume runs/pcm_city/last.pt --out runs/pcm_city
+    pcm-lite train --city <city> --resume runs/pcm_city/last.pt     # continue it: the same data again
+    pcm-lite train --city <city> --epochs 8 --out runs/pcm_city --force   # replace that run with a new one
     pcm-lite train --data /cache/nuscenes_train --config paper         # a pcm-lite preprocess folder
     torchrun --nproc_per_node=2 -m pcm_lite train --data /cache/db --out runs/ddp   # data parallel
 
 Under ``torchrun`` every process joins the process group (:func:`pcm_lite.training.loop.distributed`:
 gloo on CPUs, NCCL on GPUs), ``--batch-size`` is per process (the global batch is N times it) and rank 0
 writes the checkpoints and prints.
+
+A new run goes into a new or empty folder, or one that ``train`` made and that holds no run yet: a folder
+with a run in it (``best.pt``, ``last.pt``, ``history.json``, ``train_log.csv``) is refused unless the run is
+continued with ``--resume`` or replaced with ``--force`` (which deletes those four files first, and nothing
+else).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -32,12 +39,14 @@ from pcm_lite.cli.common import (
 )
 from pcm_lite.config import PRESETS, Config, get_config
 from pcm_lite.data.synthetic import CITIES
-from pcm_lite.model.checkpoint import read_checkpoint
+from pcm_lite.model.checkpoint import LOCK_FILE, read_checkpoint
 from pcm_lite.model.pcm import MODEL_ALIASES, MODEL_VARIANTS, variant_name
+from pcm_lite.outputs import OutputFolderError, check_output, claim_output
 from pcm_lite.training.distributed import distributed
-from pcm_lite.training.loop import train
+from pcm_lite.training.loop import RUN_FILES, _default_out_dir, train
 
 HELP = "train PCM (or an ablation) on ScenarioNet folders"
+COMMAND = "train"
 
 #: Cost of the ``paper`` preset on a CPU, measured on the 2-core course machine (AMD EPYC VM, one torch
 #: thread): ``pcm-lite bench train`` gives 1.6 s per training step (forward + backward + AdamW) of the
@@ -97,6 +106,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", default=None, metavar="LAST_PT",
                         help="continue the run of this last.pt with its stored config; flags that "
                              "contradict it are refused (default: start a new run)")
+    parser.add_argument("--force", action="store_true",
+                        help="start a new run in an --out folder that holds a run (its best.pt, last.pt, "
+                             "history.json and train_log.csv are deleted first) or that train did not make")
     parser.add_argument("--allow-data-change", action="store_true",
                         help="with --resume: go on although the data differ from the checkpoint's")
     parser.add_argument("--threads", type=positive_int, default=None,
@@ -160,6 +172,44 @@ def _folders(args: argparse.Namespace) -> list[Path]:
                            hint="regenerate the bundled data with pcm-lite make-data --sample")]
 
 
+def _not_content(name: str) -> bool:
+    """Entries that do not make a run folder non-empty: the run lock, temp files of the run files."""
+    return name.startswith(LOCK_FILE) or (name.endswith(".tmp") and any(
+        name.startswith(f".{f}.") for f in RUN_FILES))
+
+
+def claim_run_folder(args: argparse.Namespace, out: Path) -> None:
+    """Refuse, or take, the run folder ``out`` before training (:mod:`pcm_lite.outputs`).
+
+    Continuing a run in its own folder (``--resume DIR/last.pt``) is always allowed. Otherwise a folder that
+    holds any of :data:`~pcm_lite.training.loop.RUN_FILES` is refused (naming ``--resume`` and ``--force``)
+    and so is a non-empty folder that ``train`` did not make; ``--force`` deletes the run files first, so
+    that no file of the old run survives next to the new one. Only rank 0 (``$RANK``) writes or deletes.
+    """
+    flag = "--out" if args.out else "the run folder"
+    writer = int(os.environ.get("RANK", "0") or 0) == 0
+    if args.resume and Path(args.resume).resolve().parent == out.resolve():
+        if writer:
+            claim_output(out, COMMAND, True, ignore=_not_content, flag=flag)  # a run from before markers too
+        return
+    present = [f for f in RUN_FILES if os.path.lexists(out / f)]
+    if present and not args.force:
+        last = out / "last.pt"
+        cont = f"continue it with --resume {last}, " if not args.resume and last.is_file() else ""
+        raise OutputFolderError(
+            f"{flag} {out} already holds a training run ({', '.join(present)}): a new run would replace it",
+            f"{cont}choose a new --out folder, or pass --force to delete its {', '.join(RUN_FILES)} and "
+            "train a new run there (nothing else in it is deleted)")
+    if not writer:
+        check_output(out, COMMAND, args.force, ignore=_not_content, flag=flag)
+        return
+    claim_output(out, COMMAND, args.force, ignore=_not_content, flag=flag)
+    for f in present:  # only with --force
+        path = out / f
+        if path.is_symlink() or path.is_file():
+            path.unlink()
+
+
 def run(args: argparse.Namespace) -> int:
     """Train and print where the checkpoints and logs are (and what was skipped)."""
     folders = _folders(args)
@@ -170,7 +220,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"pcm-lite train: warning: the paper preset is slow on a CPU: about {s:.0f} s and {gb:.1f} GB "
               f"per step at batch {cfg.train.batch_size} on one core (measured with pcm-lite bench train); "
               f"the lite preset takes about 0.2 s per step", file=sys.stderr, flush=True)
-    out = Path(args.out) if args.out else (Path(args.resume).parent if args.resume else None)
+    out = Path(args.out) if args.out else (
+        Path(args.resume).parent if args.resume else _default_out_dir(cfg, model_name))
+    claim_run_folder(args, out)
     with distributed() as (rank, _):
         res = train(
             cfg,

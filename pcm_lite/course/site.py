@@ -7,6 +7,11 @@ with Sphinx: the course map as the landing page, one page per notebook with its 
 README's results and the instructors' guide, search, and per-page download links to the notebook and its
 student version. MathJax is served from the site itself (``sphinx-mathjax-offline``), so neither the build
 nor a page view fetches anything from the network. ``instructor=True`` keeps solutions and instructor notes.
+
+The output folder is claimed with :func:`pcm_lite.outputs.claim_output`: a new or empty folder, or one an
+earlier ``course site`` made; a rebuild deletes only the files its marker lists (the previous build) and
+copies the new build over, so anything else in the folder survives. ``force=True`` writes into another
+folder too, replacing only same-named files.
 """
 
 from __future__ import annotations
@@ -15,7 +20,6 @@ import copy
 import hashlib
 import json
 import re
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,10 +35,21 @@ from pcm_lite.course.catalog import CELL_TIMEOUT_S, COURSE, course_map_markdown,
 from pcm_lite.course.notebook_io import load, strip, tags_of
 from pcm_lite.course.runner import run_notebook
 from pcm_lite.course.student import CODE_STUB, TEXT_STUB, stub_source, student_notebook
+from pcm_lite.outputs import (
+    Claim,
+    check_output,
+    claim_output,
+    copy_into,
+    list_tree,
+    record_output,
+    remove_recorded,
+)
 from pcm_lite.utils import atomic_write_bytes
 
 #: the README sections that become the site's results page
 RESULTS_SECTIONS = ("Results",)
+#: the command that claims the site's output folder (its marker names it)
+COMMAND = "course site"
 #: theme and extensions; every one ships its assets in its Python package (nothing from a CDN)
 SPHINX_EXTENSIONS = ("myst_nb", "sphinx.ext.mathjax", "sphinx-mathjax-offline")
 
@@ -217,16 +232,37 @@ def setup(app):
 '''
 
 
+def install_site(html: str | Path, claim: Claim) -> list[str]:
+    """Put the built ``html`` tree into the claimed output folder; return the files written.
+
+    The previous build's files (listed in the folder's marker) that this build does not have are deleted,
+    the new build is copied over (same-named files replaced), folders the previous build made and left empty
+    are removed, and the marker then lists exactly this build. Nothing the marker does not list is deleted.
+    """
+    out, prev = claim.folder, claim.previous
+    if prev is not None:
+        new_files = set(list_tree(html)[0])
+        remove_recorded(out, [f for f in prev.files if f not in new_files])
+    files, dirs, made = copy_into(html, out)
+    old_dirs = set(prev.dirs) if prev is not None else set()
+    remove_recorded(out, [], sorted(old_dirs - set(dirs)))
+    record_output(out, COMMAND, files=files, dirs=[d for d in dirs if d in made or d in old_dirs])
+    return files
+
+
 def build_site(out: str | Path, instructor: bool = False, cache: str | Path | None = None,
-               notebooks: list[Path] | None = None, quiet: bool = True) -> SiteReport:
+               notebooks: list[Path] | None = None, quiet: bool = True, force: bool = False) -> SiteReport:
     """Build the site into ``out`` (HTML) and return a :class:`SiteReport`.
 
     ``cache`` (default ``<cache_dir>/site``) holds the executed notebooks and the Sphinx source; a second
-    build with nothing changed re-runs no notebook and re-renders no page.
+    build with nothing changed re-runs no notebook and re-renders no page. ``out`` must be new, empty or a
+    site built before (else :class:`pcm_lite.outputs.OutputFolderError`, unless ``force``): see
+    :func:`install_site` for what a rebuild replaces.
     """
+    out = Path(out).resolve()
+    check_output(out, COMMAND, force)  # refuse before the long build
     if build_main is None:
         raise RuntimeError('building the site needs Sphinx and MyST-NB: pip install -e ".[site]"')
-    out = Path(out).resolve()
     cache = Path(cache) if cache else paths.cache_dir() / "site"
     kind = "instructor" if instructor else "public"
     src, executed_dir = cache / f"src-{kind}", cache / "executed"
@@ -262,13 +298,5 @@ def build_site(out: str | Path, instructor: bool = False, cache: str | Path | No
         args.append("-q")
     if build_main(args) != 0:
         raise RuntimeError(f"sphinx-build failed for {src} (run `pcm-lite course site` without --quiet)")
-    if out.exists():
-        shutil.rmtree(out)
-    shutil.copytree(html, out)
+    install_site(html, claim_output(out, COMMAND, force))
     return report
-
-
-def clean_site(out: str | Path, cache: str | Path | None = None) -> None:
-    """Remove a built site and its cache (executed notebooks, Sphinx source and doctrees)."""
-    shutil.rmtree(out, ignore_errors=True)
-    shutil.rmtree(Path(cache) if cache else paths.cache_dir() / "site", ignore_errors=True)

@@ -12,6 +12,11 @@ Every file the run writes is a pure function of the data, the config and the lim
 worker count): a run killed at any point and run again gives the same index and shards, byte for byte, as an
 uninterrupted one. One run at a time per cache folder (a lock file; one left by a dead process is taken
 over).
+
+The cache folder must be new, empty, a cache (``index.json``) or a folder an earlier ``preprocess`` made (its
+marker, :mod:`pcm_lite.outputs`); any other folder is refused unless ``force``. A run deletes only what a
+run writes: shards (sub-folders of ``shards/`` with an ``info.json``) that are no longer in the data, the
+temp folders of a killed run, and its own earlier sample tables.
 """
 
 from __future__ import annotations
@@ -39,9 +44,11 @@ from pcm_lite.data.shards import (
     INDEX_DTYPE,
     CacheError,
     check_shard,
+    is_cache,
     motion_category,
     write_shard,
 )
+from pcm_lite.outputs import claim_output
 from pcm_lite.utils import atomic_write_bytes, atomic_write_text
 
 #: Scenario files per shard. Small enough that a worker holds one shard comfortably at the paper's sizes
@@ -49,6 +56,10 @@ from pcm_lite.utils import atomic_write_bytes, atomic_write_text
 #: WOMD's ~500k scenes stays at ~5k shards.
 DEFAULT_SHARD_SIZE = 100
 LOCK_FILE = ".pcm-lite-preprocess.lock"
+#: the command that claims the cache folder (its marker names it)
+COMMAND = "preprocess"
+#: the names of the sample tables that :func:`_write_index` writes (``index-<16 hex digits>.npy``)
+SAMPLES_FILE = re.compile(r"index-[0-9a-f]{16}\.npy")
 
 
 class CacheLockedError(RuntimeError):
@@ -146,10 +157,12 @@ def _pool(workers: int):
 
 def preprocess(folders, out: str | os.PathLike, cfg: FeatureConfig | None = None, *, workers: int = 1,
                shard_size: int = DEFAULT_SHARD_SIZE, limits: ReadLimits | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, force: bool = False) -> dict:
     """Featurise ``folders`` (ScenarioNet databases) into the cache folder ``out``; return a summary.
 
     ``workers``: processes that featurise shards at once. ``shard_size``: scenario files per shard.
+    ``force``: write into a non-empty ``out`` that is not a cache (else
+    :class:`pcm_lite.outputs.OutputFolderError`); only the cache's own files are ever replaced or deleted.
     Returns ``{"out", "shards", "built", "reused", "samples", "scenarios", "skipped", "index"}``; the cache
     then opens with :class:`pcm_lite.data.shards.ShardDataset` (or any command's ``--data``).
     """
@@ -168,12 +181,14 @@ def preprocess(folders, out: str | os.PathLike, cfg: FeatureConfig | None = None
     out = Path(out).expanduser().resolve()
     if any(out == f or f in out.parents for f in folders):
         raise ValueError(f"preprocess: the cache folder {out} must not lie inside a source folder")
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output(out, COMMAND, force, recognise=is_cache,
+                 ignore=lambda name: name == LOCK_FILE)  # a new, empty or cache folder (or force)
     shards_dir = out / "shards"
     shards_dir.mkdir(exist_ok=True)
     with _locked(out):
-        for p in shards_dir.glob(".*.tmp"):  # left by a killed run
-            shutil.rmtree(p, ignore_errors=True)
+        for p in shards_dir.glob(".*.tmp"):  # left by a killed run (write_shard's temp folders)
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
         entries = plan(folders, cfg, limits, int(shard_size))
         todo = []
         for e in entries:
@@ -196,12 +211,18 @@ def preprocess(folders, out: str | os.PathLike, cfg: FeatureConfig | None = None
                     bar.update(_build_task(t)["files"])
         index = _write_index(out, entries, cfg, limits, folders)
         keep = {e["name"] for e in entries}
-        for p in shards_dir.iterdir():  # shards of folders or files no longer in the data
-            if p.name not in keep and not p.name.startswith("."):
+        for p in shards_dir.iterdir():  # shards of folders or files no longer in the data (nothing else)
+            if p.name not in keep and not p.name.startswith(".") and _is_shard(p):
                 shutil.rmtree(p, ignore_errors=True)
     return {"out": str(out), "shards": len(entries), "built": len(todo), "reused": len(entries) - len(todo),
             "samples": index["samples"], "scenarios": index["num_scenarios"],
             "skipped": dict(index["skipped"]), "index": str(out / "index.json")}
+
+
+def _is_shard(path: Path) -> bool:
+    """Whether ``path`` is a shard folder (:func:`pcm_lite.data.shards.write_shard` writes its ``info.json``
+    last), not a symbolic link or anything else that a run did not write."""
+    return path.is_dir() and not path.is_symlink() and (path / "info.json").is_file()
 
 
 def _write_index(out: Path, entries: list[dict], cfg: FeatureConfig, limits: ReadLimits,
@@ -257,7 +278,7 @@ def _write_index(out: Path, entries: list[dict], cfg: FeatureConfig, limits: Rea
     ordered = {"format": FORMAT, **{k: index[k] for k in sorted(index) if k != "format"}}
     atomic_write_text(out / "index.json", json.dumps(ordered, default=str))
     for p in out.glob("index-*.npy"):  # sample tables of earlier runs
-        if p.name != samples_file:
+        if p.name != samples_file and SAMPLES_FILE.fullmatch(p.name) and not p.is_symlink():
             with contextlib.suppress(OSError):
                 p.unlink()
     return index

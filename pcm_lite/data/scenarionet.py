@@ -40,10 +40,11 @@ from pcm_lite.utils import atomic_write_bytes
 
 __all__ = [
     "ALLOWED_GLOBALS", "MAPPING_FILE", "SUMMARY_FILE", "MissingScenarioFilesError",
-    "MissingScenarioFilesWarning", "NoDatabaseError", "RestrictedUnpickler", "ScenarioFormatError",
-    "UnsafePickleError", "canonicalize", "export_file_name", "find_databases", "is_scenario_file",
-    "iter_scenarios", "load_scenario", "missing_files", "read_bytes", "read_dataset_summary", "read_scenario",
-    "resolve_databases", "safe_load", "scenario_path", "write_dataset",
+    "MissingScenarioFilesWarning", "NoDatabaseError", "RestrictedUnpickler", "ScenarioExistsError",
+    "ScenarioFormatError", "UnsafePickleError", "canonicalize", "export_file_name", "find_databases",
+    "is_scenario_file", "iter_scenarios", "load_scenario", "missing_files", "read_bytes",
+    "read_dataset_summary", "read_scenario", "resolve_databases", "safe_load", "scenario_path",
+    "write_dataset",
 ]
 
 SUMMARY_FILE = "dataset_summary.pkl"
@@ -467,7 +468,23 @@ def _plain(obj: object) -> object:
     return obj
 
 
-def write_dataset(folder: str | os.PathLike, scenarios: Iterable[dict]) -> list[str]:
+class ScenarioExistsError(FileExistsError):
+    """:func:`write_dataset` with ``add=True`` met a scenario file name the database already holds."""
+
+    hint = ("choose another --seed (the file names come from the city, the seed and the index) or another "
+            "--out folder, or pass --force to overwrite those files")
+
+
+def _existing(folder: Path) -> tuple[dict, dict]:
+    """The summary and mapping of the database ``folder`` as they are (for :func:`write_dataset`'s ``add``):
+    read with the restricted reader; without a summary, its scenario files on disk (as the readers list
+    them); nothing for a folder without either."""
+    summary, _, mapping = read_dataset_summary(folder, check_file_existence=False)
+    return dict(summary), dict(mapping)
+
+
+def write_dataset(folder: str | os.PathLike, scenarios: Iterable[dict], *, add: bool = False,
+                  overwrite: bool = False) -> list[str]:
     """Write scenario dicts as a ScenarioNet database; return the file names written.
 
     Each scenario is a plain dict (``id``, ``version``, ``length``, ``tracks``, ``dynamic_map_states``,
@@ -476,16 +493,38 @@ def write_dataset(folder: str | os.PathLike, scenarios: Iterable[dict]) -> list[
     that
     numpy 1.x and 2.x, MetaDrive's reader and :func:`read_scenario` all load it), ``dataset_summary.pkl``
     (file name -> metadata, with arrays as lists and sets as tuples, so it needs no numpy to load) and
-    ``dataset_mapping.pkl`` (file name -> ``''``). The same input gives the same bytes.
+    ``dataset_mapping.pkl`` (file name -> ``''``), each atomically. The same input gives the same bytes.
+
+    ``add=True`` adds to the database already in ``folder``: its summary and mapping (read with the
+    restricted reader; a folder of ``sd_*.pkl`` without a summary counts its files) are kept and the new
+    files appended. A new file name that the database already lists, or that is on disk, raises
+    :class:`ScenarioExistsError` before that file is written -- the summary then lists everything added so
+    far -- unless ``overwrite``, which replaces that file.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    old_summary, old_mapping = _existing(folder) if add else ({}, {})
     summary: dict[str, dict] = {}
-    for sc in scenarios:
-        md = sc["metadata"]
-        name = export_file_name(md["dataset"], sc["version"], sc["id"])
-        _dump(sc, folder / name)
-        summary[name] = _plain(md)
-    _dump(summary, folder / SUMMARY_FILE)
-    _dump({name: "" for name in summary}, folder / MAPPING_FILE)
+
+    def finish() -> None:
+        merged = {**old_summary, **summary}
+        _dump(merged, folder / SUMMARY_FILE)
+        _dump({**{n: old_mapping.get(n, "") for n in old_summary}, **{n: "" for n in summary}},
+              folder / MAPPING_FILE)
+
+    try:
+        for sc in scenarios:
+            md = sc["metadata"]
+            name = export_file_name(md["dataset"], sc["version"], sc["id"])
+            if add and not overwrite and (name in old_summary or name in summary
+                                          or os.path.lexists(folder / name)):
+                raise ScenarioExistsError(f"{folder} already holds the scenario file {name}: not overwritten "
+                                          f"({len(summary)} new scenario(s) added before it)")
+            _dump(sc, folder / name)
+            summary[name] = _plain(md)
+    except BaseException:
+        if add and summary:  # the database lists every file on disk, the new ones written so far included
+            finish()
+        raise
+    finish()
     return list(summary)

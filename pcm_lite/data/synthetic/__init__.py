@@ -147,19 +147,25 @@ def make_dataset(
     split: str = "train",
     progress: bool = False,
     jobs: int = 1,
+    *,
+    add: bool = False,
+    overwrite: bool = False,
 ) -> list[str]:
     """Write ``n`` scenarios of ``city`` as a ScenarioNet database in ``out``; return the file names.
 
     ``split`` is recorded in each scenario's metadata (``metadata["split"]``); use disjoint seeds for train
     and test. ``progress`` shows a tqdm bar; ``jobs > 1`` generates in that many processes (same files:
-    every scenario is a pure function of ``(city, seed, index)`` and the order is kept).
+    every scenario is a pure function of ``(city, seed, index)`` and the order is kept). ``add`` adds to the
+    database already in ``out`` (refusing a file name it holds unless ``overwrite``): see
+    :func:`pcm_lite.data.scenarionet.write_dataset`.
     """
 
     get_city(city)
     if n < 1:
         raise ValueError(f"make_dataset: n must be >= 1, got {n}")
     tasks = [(city, int(seed), i, split) for i in range(n)]
-    return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, city, split, progress))
+    return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, city, split, progress), add=add,
+                         overwrite=overwrite)
 
 
 def make_styled_dataset(
@@ -170,17 +176,22 @@ def make_styled_dataset(
     split: str = "train",
     progress: bool = False,
     jobs: int = 1,
+    *,
+    add: bool = False,
+    overwrite: bool = False,
 ) -> list[str]:
     """Write ``n`` scenarios of the dataset style ``style`` (:data:`DATASETS`) as one ScenarioNet database.
 
     Scenario ``i`` comes from the style's city ``cities[i % len(cities)]`` with generator index ``i``, so
-    every dataset mixes the same city layouts in the same proportions; the rest as :func:`make_dataset`.
+    every dataset mixes the same city layouts in the same proportions; the rest (``add``, ``overwrite``
+    too) as :func:`make_dataset`.
     """
     st = get_style(style)
     if n < 1:
         raise ValueError(f"make_styled_dataset: n must be >= 1, got {n}")
     tasks = [(st.cities[i % len(st.cities)], int(seed), i, split, st.name) for i in range(n)]
-    return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, st.name, split, progress))
+    return write_dataset(out, _progress(generate_many(tasks, jobs=jobs), n, st.name, split, progress),
+                         add=add, overwrite=overwrite)
 
 
 def _progress(it, n: int, city: str, split: str, on: bool):
