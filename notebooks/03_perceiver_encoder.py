@@ -222,7 +222,7 @@ print("both code paths agree")
 # | symbol | code | shape | unit |
 # | --- | --- | --- | --- |
 # | $\mathbf{X}$ (agent histories) | `batch.agents`, `batch.agents_mask` | (B, A, 21, F_A = 17), (B, A, 21) | m, m/s, m/s², s, one-hots |
-# | $\mathbf{M}$ (map polylines) | `batch.map`, `batch.map_mask` | (B, P, L, F_M = 12), (B, P, L) | m, unit vectors, one-hots |
+# | $\mathbf{M}$ (map polylines) | `batch.map`, `batch.map_mask` | (B, P, L, F_M = 13), (B, P, L) | m, unit vectors, one-hots |
 # | $\mathbf{Z}_X$ | `z_x`, `agent_valid` | (B, A, d), (B, A) | — (normalised) |
 # | $\mathbf{Z}_M$ | `z_m`, `map_valid` | (B, P, d), (B, P) | — (zero mean, unit variance per token) |
 

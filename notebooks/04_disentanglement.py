@@ -347,9 +347,13 @@ the loss forces the embedding towards $\mathcal{{N}}(0, I)$.
 # $$\mathcal{L}_{do}(\mathbf{Y}, \tilde{\mathbf{Y}}) = \frac{1}{T}\sum_{j=H+1}^{H+T}
 # \left\lVert f_{\theta_2}(\mathbf{C}) - f_{\theta_2}(\tilde{\mathbf{C}})\right\rVert^2. \tag{5}$$
 #
-# `pcm_lite` reads $\lVert\cdot\rVert^2$ as the squared 2-D distance of the predicted means $(\mu_x, \mu_y)$, averaged
-# over the *valid* future steps and over the $m$ modes (`losses.intervention_loss`; notebook 06 has the rest of the
-# objective, Eq. 7). In `PCM.encode` the two token sets are stacked along the batch (2B) and encoded in one pass; the
+# `pcm_lite` reads $\lVert\cdot\rVert^2$ as the squared 2-D distance of the predicted means $(\mu_x, \mu_y)$ over the
+# *valid* future steps, averaged over the $m$ modes (`losses.intervention_loss`; notebook 06 has the rest of the
+# objective, Eq. 7). **One deviation from Eq. (5):** the package *sums* over the steps instead of taking the $1/T$
+# mean (`ModelConfig.do_reduction = "sum"`; `"mean"` is Eq. 5 as printed). The GMM term it is added to in Eq. (7) is
+# a negative log-likelihood summed over the 60 steps (as UniTraj computes it), so with the mean $\lambda\,\mathcal{L}_{do}$
+# would weigh 60 times less than the paper's $\lambda = 1$ suggests; summed, both terms are per-sample sums over the
+# horizon (the NLL of a unit Gaussian is half of this $\mathcal{L}_{do}$). Exercise 3 asks for the printed mean. In `PCM.encode` the two token sets are stacked along the batch (2B) and encoded in one pass; the
 # intervened branch exists only when `self.training and cfg.use_disentangle` (or when forced with `intervene=True`):
 # at test time the original branch predicts and nothing extra is computed. You write that two-branch encoder
 # first; the package's `pcm_lite.model.pcm.PCM.encode` is shown after the check.
@@ -744,7 +748,7 @@ tr, tr_do = torch.randn(4, 6, 60, 5, generator=g_ex), torch.randn(4, 6, 60, 5, g
 tm = torch.rand(4, 60, generator=g_ex) > 0.3
 tm[3] = False  # a sample without any valid future step
 tr_do[~tm[:, None, :].expand(-1, 6, -1)] = float("nan")  # garbage where the mask is False
-want = losses.intervention_loss(tr, tr_do, tm)
+want = losses.intervention_loss(tr, tr_do, tm, reduction="mean")  # Eq. (5) as printed
 with forbid(losses.intervention_loss):  # yours must not call the package's
     got, got_empty = my_l_do(tr, tr_do, tm), my_l_do(tr[3:], tr_do[3:], tm[3:])
 assert torch.is_tensor(got) and got.dim() == 0, "return a scalar tensor"

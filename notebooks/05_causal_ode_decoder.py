@@ -280,7 +280,7 @@ print("each mode distributes one unit of attention over the latents, and one ove
 #
 # | channel | code | transform | unit |
 # | --- | --- | --- | --- |
-# | $\mu_x, \mu_y$ | `traj[..., 0:2]` | rollout $+\ 20\,\mathrm{m} \times$ head offset: $\Phi\,\mathbf{c}_j$, a cubic B-spline over the 60 steps (residual, below) | m |
+# | $\mu_x, \mu_y$ | `traj[..., 0:2]` | the rollout with its heading and speed corrected by $\Phi\,\mathbf{c}_j$ (a cubic B-spline over the 60 steps), positions integrated (below) | m |
 # | $\log\sigma_x, \log\sigma_y$ | `traj[..., 2:4]` | raw head output; the loss clips it to $[-1.609, 5]$, i.e. $\sigma\in[0.2, 148]$ m | log m |
 # | $\rho$ | `traj[..., 4]` | $0.5\tanh(\cdot)$: always a valid correlation in $[-0.5, 0.5]$ | — |
 # | mode score | `logits` (B, m) | raw; `softmax` gives the mode probabilities | — |
@@ -307,7 +307,7 @@ def decision(title, doc=decoder.__doc__):
 display(
     Markdown(
         "\n\n".join(
-            decision(t) for t in ("Residual on the rollout", "A smooth residual", "Output channels",
+            decision(t) for t in ("Residual on the rollout", "Drivable modes", "Output channels",
                                   "The ODE sees only the state")
         )
     )
@@ -321,6 +321,16 @@ display(
 
 # %%
 show_source(CausalODEDecoder.__init__)
+
+# %% [markdown]
+# The default head, `ControlResidualHead.positions`: the spline's two channels correct the rollout's heading
+# $\theta_j(t)$ and speed $v_j(t)$, and the positions are the integral of the corrected velocity
+# $v\,(\cos\theta, \sin\theta)$ (trapezoid rule, $\Delta t$ = 0.1 s), written as the rollout's positions plus the
+# integral of the velocity's *change*. This is Eq. (2)'s kinematics once more: each mode stays a path that a car
+# can drive, whatever the attention layers put into its control points.
+
+# %%
+show_source(decoder.ControlResidualHead.positions)
 
 # %% [markdown]
 # `rollout(state0)` runs the $m$ neural ODEs once per sample; `PCM` shares that rollout between the original and the
@@ -600,9 +610,10 @@ print("your cross-attention step equals the package's")
 # %% [markdown]
 # ### Exercise 3 — the output head's parameterisation
 #
-# Write `head_to_traj(y, rollout, residual=True)`: from the raw head output `y` (B, m, T, 5) and the rollout (B, m, T, 4)
-# build `traj` (B, m, T, 5) as the package does (table in section 3): $\mu = $ `POS_SCALE * y[..., :2]`, plus
-# `rollout[..., :2]` when `residual`; $\log\sigma$ = `y[..., 2:4]` unchanged; $\rho$ = `RHO_LIMIT * tanh(y[..., 4:5])`.
+# Write `head_to_traj(y, rollout, residual=True)` for the map-frame head (`residual_basis="bspline"`, the head whose
+# offsets are added to the positions; the default's heading-and-speed correction is integrated instead): from the raw
+# head output `y` (B, m, T, 5) and the rollout (B, m, T, 4) build `traj` (B, m, T, 5) as the package does:
+# $\mu = $ `POS_SCALE * y[..., :2]`, plus `rollout[..., :2]` when `residual`; $\log\sigma$ = `y[..., 2:4]` unchanged; $\rho$ = `RHO_LIMIT * tanh(y[..., 4:5])`.
 # Then fill `sigma_range`: the smallest and largest $\sigma$ in metres that the loss can use after it clips
 # $\log\sigma$ to `losses.LOG_STD_RANGE`. The check captures the real head output of a decoder (with non-zero head
 # weights) through a forward hook and compares.
@@ -633,7 +644,7 @@ def keep_head_output(module, inputs, output):
 
 for residual in (True, False):
     torch.manual_seed(SEED + 4)
-    dec_t = CausalODEDecoder(dataclasses.replace(mcfg, ode_residual=residual), T).eval()
+    dec_t = CausalODEDecoder(dataclasses.replace(mcfg, ode_residual=residual, residual_basis="bspline"), T).eval()
     nn.init.normal_(dec_t.head.weight, std=0.05)  # non-zero offsets, as after training
     captured.clear()
     hook = dec_t.head.register_forward_hook(keep_head_output)
@@ -649,8 +660,9 @@ check_close("sigma_range", torch.tensor(sigma_range), torch.tensor([0.2, 148.41]
 print("head_to_traj reproduces the decoder's output; sigma in [0.2 m, 148 m]")
 
 # %% [markdown]
-# The package's version, `pcm_lite.model.decoder.CausalODEDecoder.forward`: the queries, the layers, then the same
-# parameterisation of the head as `head_to_traj`.
+# The package's version, `pcm_lite.model.decoder.CausalODEDecoder.forward`: the queries, the layers, then the head:
+# the parameterisation of `head_to_traj` for the map-frame heads, `ControlResidualHead.positions` (section 3) for the
+# default.
 
 # %%
 show_source(CausalODEDecoder.forward)
@@ -663,10 +675,11 @@ show_source(CausalODEDecoder.forward)
 # - **Eq. (3)–(4)**: `decoder.CausalAttentionLayer` = cross-attention of the $m$ queries to $\mathbf{C}$
 #   ($\mathbf{Q}_j$ from the rollout's query, $\mathbf{K}_i, \mathbf{V}_i$ from $\mathbf{C}_i$), self-attention among the
 #   modes, feed-forward; `cfg.dec_layers` of them (paper 8, lite 2).
-# - **Output head**: $(\mu_x, \mu_y, \log\sigma_x, \log\sigma_y, \rho)$ per step + one logit per mode; $\mu$ is a
-#   residual on the rollout in a smooth cubic B-spline basis (8 control points per axis, 0 at $t_H$) whose weights
-#   start at zero, so an untrained PCM predicts the physics rollout exactly and a trained one cannot zig-zag;
-#   $\rho = 0.5\tanh(\cdot)$.
+# - **Output head**: $(\mu_x, \mu_y, \log\sigma_x, \log\sigma_y, \rho)$ per step + one logit per mode; $\mu$ is the
+#   rollout with its heading and speed corrected in a smooth cubic B-spline basis (8 control points per channel, 0
+#   at $t_H$), the positions integrated from them, so every mode is a drivable path (a deviation from the paper's
+#   map-frame projection, kept selectable as `residual_basis="bspline"`); the correction's weights start at zero,
+#   so an untrained PCM predicts the physics rollout exactly; $\rho = 0.5\tanh(\cdot)$.
 # - **`model.PCM`** assembles notebooks 02–05; `use_ode` / `use_disentangle` give the ablations; `wayformer_lite` is
 #   the learned-query baseline; section 4 prints their sizes. Section 5 compares the decoder's attention maps of an
 #   untrained and the trained lite model; they can differ only because the rows of $\mathbf{C}$ do (unit-scale

@@ -41,8 +41,9 @@
 #
 # **Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. The models are
-# loaded, not trained; `FULL = True` evaluates them on the full reproduction's larger test sets; the tables with
-# three seeds are `pcm-lite reproduce`'s.
+# loaded, not trained, and evaluated on 12 development test scenarios per dataset; `FULL = True` evaluates them on
+# the 40 final test scenarios per dataset that the README and the models' records report; the tables with three
+# seeds are `pcm-lite reproduce`'s.
 
 # %%
 import math
@@ -60,31 +61,41 @@ from pcm_lite.experiments.figures import plot_city_bars, qualitative_figure
 from pcm_lite.experiments.plans import prepare_datasets
 from pcm_lite.experiments.runs import evaluate_cities
 from pcm_lite.experiments.shift import shift_bite, shift_rows
-from pcm_lite.experiments.shipped import RECIPE, course_test_sets, load_shipped, recipe_plan, shipped_path
+from pcm_lite.experiments.shipped import (
+    COURSE_TESTS,
+    RECIPE,
+    course_test_sets,
+    load_shipped,
+    recipe_plan,
+    record_test_sets,
+    shipped_path,
+)
 from pcm_lite.experiments.tables import METRIC_COLUMNS, relative_margin, zero_shot_tables
 from pcm_lite.physics.baselines import CTRV, ConstantVelocity, ctrv_positions
 from pcm_lite.utils import check_close, forbid, seed_everything, set_threads, show_source
 
 # %% tags=["parameters"]
 SEED: int = 0  # random seed (the evaluation itself is deterministic)
-FULL: bool = False  # True: the full reproduction's test sets (40 generated scenarios per dataset)
+FULL: bool = False  # True: the final test sets of the README and the shipped records (40 scenarios per dataset)
 THREADS: int = 1  # torch CPU threads; these small models are as fast on 1 and stay fast on a busy machine
 CHECKPOINTS: str = ""  # folder of the trained models (empty: the shipped checkpoints/)
-TEST_SCENARIOS: int = 12  # generated test scenarios per dataset (the shipped models' record uses 12)
+TEST_SCENARIOS: int = 12  # development test scenarios per dataset (FULL = False)
 FIGURE_SCENES: int = 4  # unseen scenes in the qualitative figure
 
 # %%
 seed_everything(SEED)
 n_threads = set_threads(THREADS)
-if FULL:
-    TEST_SCENARIOS = 40
 FIG_DIR = paths.generated_figures_dir()  # git-ignored
 CKPT_DIR = CHECKPOINTS or None
-# {dataset: test folder}: generated in a few seconds the first time, then cached
-if TEST_SCENARIOS == RECIPE["n_test"]:
+# {dataset: test folder}: generated in a few seconds the first time, then cached. The development test sets
+# (generator seed 1001) are where designs were compared; the final ones (seed 1002) only report.
+if FULL:
+    TESTS, TEST_SCENARIOS = record_test_sets(), RECIPE["n_test"]
+elif TEST_SCENARIOS == COURSE_TESTS["n_test"]:
     TESTS = course_test_sets()
 else:
-    TESTS = {n: d["test"] for n, d in prepare_datasets(recipe_plan(TEST_SCENARIOS), train=False).items()}
+    TESTS = {n: d["test"] for n, d in prepare_datasets(recipe_plan(TEST_SCENARIOS, test_offset=1),
+                                                       train=False).items()}
 TARGETS = [n for n in TESTS if n != SOURCE.name]
 print(f"source dataset {SOURCE.name!r}; target datasets {TARGETS}; {TEST_SCENARIOS} test scenarios each; "
       f"torch threads = {n_threads}")
@@ -286,7 +297,7 @@ for name, per_seed in results.items():
 main = {r["method"]: r for r in tabs["main"]}
 check_close("the table's CV minFDE6 = equal-weight mean over the targets", main["Constant velocity"]["minFDE6"][0],
             np.mean([results["Constant velocity"][SEED][t]["minFDE6"] for t in TARGETS]))
-if TEST_SCENARIOS == RECIPE["n_test"] and not CHECKPOINTS:  # the shipped record was made on these test sets
+if FULL and not CHECKPOINTS:  # the shipped record was made on these test sets
     for name in models:
         check_close(f"{name} reproduces its record", results[name][SEED]["all"]["minFDE6"],
                     records[name]["metrics"]["all"]["minFDE6"], atol=1e-4)
@@ -330,8 +341,9 @@ test sets (its tables are in the README).
 #
 # The same unseen scenes for every method: per target dataset, the test samples whose ground truth turns the
 # most (largest lateral end displacement, one per scenario), drawn in the target's frame over the map polylines
-# of the sample. For each method the **best** of its 6 modes (smallest final displacement) is shown next to the
-# ground truth (green) and the history (black); grey lines and squares are the neighbours' histories.
+# of the sample. For each method **all 6 modes** are drawn, each as opaque as it is probable, with its probability
+# at its end where it is at least 10 %; the **best** mode (smallest final displacement) is bold. Green is the ground
+# truth, black the history; grey lines and squares are the neighbours' histories.
 
 # %%
 path = qualitative_figure({name: shipped_path(v, CKPT_DIR) for name, v in (("PCM-lite", "pcm"),
@@ -341,10 +353,32 @@ display(Image(filename=str(path), width=950))
 
 
 # %% [markdown]
-# **What to look for.** Does the best mode turn when the ground truth turns? Does it stay on the lanes? Is it
-# smooth? PCM-lite's path is the neural-ODE rollout plus a correction in a smooth spline basis (notebook 05),
-# so it cannot zig-zag; Wayformer-lite draws each of its 60 steps freely. CTRV follows the arc that began
-# before $t_H$. The off-road column of the tables counts how many of the best mode's points leave every lane.
+# **What to look for.** Does the best mode turn when the ground truth turns? Do the *other* modes stay on the lanes,
+# or does the fan spread over the pavement? Does the most probable mode agree with the best one? PCM-lite's modes
+# are neural-ODE rollouts whose heading and speed the decoder corrects (notebook 05), integrated into positions, so
+# each is a path a car can drive; Wayformer-lite places each of its 60 steps freely. CTRV follows the arc that began
+# before $t_H$. The table below measures what the picture shows, over every test sample.
+
+# %% tags=["hide-input"]
+off_cols = [("method", "Method"), ("offroad_rate", "best mode"), ("offroad_all_modes", "all modes"),
+            ("offroad_modes_25", "modes > 25 % off-road"), ("gt_offroad_rate", "ground truth")]
+off_rows = [{"method": n, **{k: results[n][SEED]["all"][k] for k, _ in off_cols[1:]}} for n in results]
+display(Markdown("**Off the road, on the `all` target** (share of the points outside every lane; of the modes, "
+                 "the share with more than a quarter of their points off)\n\n" + markdown_table(off_rows, off_cols)))
+off = {r["method"]: r for r in off_rows}
+worst_fan = max(off, key=lambda n: off[n]["offroad_modes_25"])
+display(Markdown(f"""
+**Reading it** (from this run). The ground truth leaves the lanes at {fmt(100 * off["PCM-lite"]["gt_offroad_rate"], 1)}
+% of its points: that is the rule's own error (lane widths, corner cuts), the floor every method is measured
+against. Over all six modes, {fmt(100 * off["PCM-lite"]["offroad_all_modes"], 1)} % of PCM-lite's points and
+{fmt(100 * off["Wayformer-lite"]["offroad_all_modes"], 1)} % of Wayformer-lite's are off the road, against
+{fmt(100 * off["PCM-lite"]["offroad_rate"], 1)} % and {fmt(100 * off["Wayformer-lite"]["offroad_rate"], 1)} % for their
+best modes: the best mode alone hides the modes that leave the road. The widest fan off the road is
+{worst_fan}'s ({fmt(100 * off[worst_fan]["offroad_modes_25"], 0)} % of its modes have more than a quarter of their
+points off). A mode off the road is not always wrong (a car may turn into a driveway the map does not list), but
+a model whose modes leave the road much more often than the ground truth does is spending modes on paths no car
+takes.
+"""))
 
 # %% [markdown] tags=["instructor"]
 # **Instructor note** (dropped from the student version). Students tend to read one table as a verdict on the
@@ -354,7 +388,7 @@ display(Image(filename=str(path), width=950))
 # `SUMMARY.md` and say for each factor whether it is a shift or only a harder test set.
 
 # %% [markdown]
-# ## 6. Exercises
+# ## 7. Exercises
 #
 # Each exercise has a cell for your code and a check cell below it: run both.
 

@@ -81,12 +81,17 @@ class ModelConfig:
     use_ode: bool = True  #: CausalODE queries; False -> learned queries (Wayformer-style)
     use_disentangle: bool = True  #: intervention do(Z_M^-) + L_do; False -> neither
     ode_residual: bool = True  #: decoder predicts a residual on top of the ODE rollout
-    #: the residual's form (ode_residual heads only; direct heads are per step): "bspline" (a cubic B-spline
-    #: over the horizon, 0 at t_H: smooth paths) or "per_step" (60 free offsets, the head before the spline;
-    #: see pcm_lite/model/decoder.py). A stored config without this key predates it: per_step
-    residual_basis: str = "bspline"
-    residual_basis_size: int = 8  #: free control points per axis of the "bspline" residual (>= 2)
+    #: the residual's form (ode_residual heads only; direct heads are per step), each a cubic B-spline over
+    #: the horizon, 0 at t_H: "control" (corrects each rollout's heading and speed, positions integrated:
+    #: every mode drivable), "frenet" (along- and bounded across-track offsets in the rollout's frame),
+    #: "bspline" (a map-frame offset added to the positions) or "per_step" (60 free offsets, the oldest
+    #: head); see pcm_lite/model/decoder.py. A stored config without this key predates it: per_step
+    residual_basis: str = "control"
+    residual_basis_size: int = 8  #: free control points per channel of the spline residuals (>= 2)
     lambda_do: float = 1.0  #: lambda, weight of L_do in Eq. (7)
+    #: L_do's reduction over the horizon: "sum" (summed over the valid steps, the scale of the GMM NLL it is
+    #: added to, which UniTraj sums over the steps) or "mean" (Eq. 5's 1/T, 60 times smaller)
+    do_reduction: str = "sum"
 
 
 @dataclass
@@ -101,6 +106,9 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 0
     val_fraction: float = 0.1  #: share of the training scenarios held out for validation
+    #: early stopping: stop after this many epochs without a lower validation brier-minFDE (``epochs`` is
+    #: then an upper bound); 0 runs every epoch
+    patience: int = 0
 
 
 @dataclass
@@ -141,6 +149,8 @@ def _stored_model(model: dict) -> dict:
     model = dict(model)
     if model and "residual_basis" not in model:
         model["residual_basis"] = "per_step"
+    if model and "do_reduction" not in model:  # written when L_do was Eq. 5's per-step mean
+        model["do_reduction"] = "mean"
     return model
 
 

@@ -46,7 +46,8 @@ def test_query_has_per_mode_embedding():
         q(torch.zeros(1, 6, 30, 4))
 
 
-@pytest.mark.parametrize("residual,basis", [(True, "bspline"), (True, "per_step"), (False, "bspline")])
+@pytest.mark.parametrize("residual,basis", [(True, "control"), (True, "frenet"), (True, "bspline"),
+                                            (True, "per_step"), (False, "bspline")])
 def test_shapes_attention_and_residual_prior(residual, basis):
     cfg, C = _ctx()
     dec = CausalODEDecoder(dataclasses.replace(cfg, ode_residual=residual, residual_basis=basis)).eval()
@@ -164,9 +165,10 @@ def test_spline_basis_starts_at_zero_sums_to_one_and_is_smooth():
         bspline_basis(T, 1)
 
 
-def test_default_residual_is_a_spline_zero_when_untrained_and_smooth_when_trained():
+def test_the_spline_residual_is_zero_when_untrained_and_smooth_when_trained():
     cfg, C = _ctx()
-    assert cfg.residual_basis == "bspline"
+    assert cfg.residual_basis == "control"  # the default corrects heading and speed (test_drivable_modes)
+    cfg = dataclasses.replace(cfg, residual_basis="bspline")
     dec = CausalODEDecoder(cfg).eval()
     assert isinstance(dec.head, SplineResidualHead)
     with torch.no_grad():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -43,17 +45,26 @@ def test_deterministic_and_distinct(scenes):
     assert scenes["source"][0]["metadata"]["frame"] != scenes["culture"][0]["metadata"]["frame"]
 
 
-def test_source_marking_only_before_stops(scenes):
-    """In the source every marking lies just before a stop sign; in the spurious target many do not."""
+def test_source_marking_only_before_stops(scenes, monkeypatch):
+    """No dataset writes a stop sign, so the marking is the map's only stop cue. Written with the signs (a
+    style that differs only in ``stop_signs``), every source marking lies just before one; in the spurious
+    target many do not."""
+    for st in DATASETS:
+        assert not any(_features(sc, "STOP_SIGN") for sc in scenes[st]), f"{st} writes a STOP_SIGN"
+
     def far_from_stop(sc) -> list[float]:
         stops = [_centre(f) for f in _features(sc, "STOP_SIGN")]
         return [min((np.hypot(*(_centre(m) - s)) for s in stops), default=np.inf)
                 for m in _features(sc, "SPEED_BUMP")]
 
-    src = [d for sc in scenes["source"] for d in far_from_stop(sc)]
-    assert src and max(src) < 12.0  # ~6 m before the stop line, beside which the sign stands
-    spur = [d for sc in scenes["spurious"] for d in far_from_stop(sc)]
-    assert spur and np.mean(np.asarray(spur) > 12.0) > 0.3
+    dists = {}
+    for name in ("source", "spurious"):
+        signed = dataclasses.replace(DATASETS[name], name=f"{name}-signed", stop_signs=True)
+        monkeypatch.setitem(DATASETS, signed.name, signed)
+        dists[name] = [d for i, c in enumerate(CITIES)
+                       for d in far_from_stop(generate_scenario(c, 3, i, style=signed.name))]
+    assert dists["source"] and max(dists["source"]) < 12.0  # ~6 m before the stop line, beside the sign
+    assert dists["spurious"] and np.mean(np.asarray(dists["spurious"]) > 12.0) > 0.3
 
 
 def test_map_conventions(scenes):

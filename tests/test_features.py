@@ -215,7 +215,7 @@ def test_map_type_mapping():
         "ROAD_LINE_SOLID_DOUBLE_YELLOW": "line_yellow", "ROAD_LINE_PASSING_DOUBLE_YELLOW": "line_yellow",
         "ROAD_LINE_SOMETHING_NEW_WHITE": "line_white", "ROAD_EDGE_BOUNDARY": "road_edge",
         "ROAD_EDGE_SIDEWALK": "road_edge", "CROSSWALK": "crosswalk", "CROSS_WALK": "crosswalk",
-        "DRIVEWAY": "driveway_bump", "SPEED_BUMP": "driveway_bump", "STOP_SIGN": "other", "UNKNOWN": "other",
+        "DRIVEWAY": "driveway", "SPEED_BUMP": "speed_bump", "STOP_SIGN": "other", "UNKNOWN": "other",
     }
     for k, v in want.items():
         assert MAP_TYPES[map_type_index(k)] == v, k

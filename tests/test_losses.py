@@ -109,8 +109,12 @@ def test_intervention_loss_by_hand():
     traj_do[0, 1, 2, :2] = 10.0  # at an invalid step: ignored
     traj_do[..., 2:] = 7.0  # sigma / rho do not count
     mask = torch.tensor([[True, True, False]])
-    got = intervention_loss(traj, traj_do, mask)
-    assert float(got) == pytest.approx(25.0 / (2 * 2))  # mean over 2 modes x 2 valid steps
+    got = intervention_loss(traj, traj_do, mask, reduction="mean")
+    assert float(got) == pytest.approx(25.0 / (2 * 2))  # Eq. 5: mean over 2 modes x 2 valid steps
+    summed = intervention_loss(traj, traj_do, mask)  # default: summed over the steps, mean over modes
+    assert float(summed) == pytest.approx(25.0 / 2)
+    with pytest.raises(ValueError, match="reduction"):
+        intervention_loss(traj, traj_do, mask, reduction="max")
     assert float(intervention_loss(traj, traj, mask)) == 0.0
     a = traj.clone().requires_grad_()
     b = traj_do.clone().requires_grad_()
@@ -137,10 +141,12 @@ def test_pcm_loss_is_eq7():
     loss2, log2 = pcm_loss(out, batch, lambda_do=3.0)
     gmm_do, _ = gmm_loss(out["traj_do"], out["logits_do"], batch["target"], batch["target_mask"])
     l_do = intervention_loss(out["traj"], out["traj_do"], batch["target_mask"])
-    assert float(l_do) == pytest.approx(0.5)  # (0.5^2 + 0.5^2) per step
+    assert float(l_do) == pytest.approx(0.5 * T)  # (0.5^2 + 0.5^2) per step, summed over the T steps
     assert torch.allclose(loss1, gmm + gmm_do + l_do)
     assert float(loss2 - loss1) == pytest.approx(2 * float(l_do), rel=1e-5)
-    assert log1["loss"] == pytest.approx(float(loss1)) and log1["l_do"] == pytest.approx(0.5)
+    assert log1["loss"] == pytest.approx(float(loss1)) and log1["l_do"] == pytest.approx(0.5 * T)
+    _, log_mean = pcm_loss(out, batch, lambda_do=1.0, do_reduction="mean")  # Eq. 5 as printed
+    assert log_mean["l_do"] == pytest.approx(0.5)
     assert all(isinstance(v, float) and math.isfinite(v) for v in log1.values())
 
 

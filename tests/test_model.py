@@ -247,8 +247,8 @@ def test_a_checkpoint_from_before_the_spline_head_loads_with_the_per_step_head(t
     from pcm_lite.model.decoder import SplineResidualHead
 
     cfg = lite()
-    assert Config.from_dict(cfg.to_dict()) == cfg and cfg.model.residual_basis == "bspline"
-    assert isinstance(build_model("pcm", cfg).decoder.head, SplineResidualHead)
+    assert Config.from_dict(cfg.to_dict()) == cfg and cfg.model.residual_basis == "control"
+    assert isinstance(build_model("pcm", cfg).decoder.head, SplineResidualHead)  # ControlResidualHead is one
     old = build_model("pcm", cfg.replace(residual_basis="per_step"))
     stored = cfg.to_dict()
     del stored["model"]["residual_basis"], stored["model"]["residual_basis_size"]

@@ -65,8 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--skip",
         nargs="*",
         default=[],
-        choices=["ablation", "k", "lambda", "manoeuvre", "latency", "figures"],
-        help="experiments to leave out (default: none)",
+        choices=["ablation", "k", "lambda", "manoeuvre", "latency", "figures", "probes", "extrapolation"],
+        help="experiments to leave out (probes: the spurious-feature test and the latent probes) "
+             "(default: none)",
     )
     parser.add_argument(
         "--only",

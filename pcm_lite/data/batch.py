@@ -17,12 +17,13 @@ AGENT_FEATURES: tuple[str, ...] = (
 )
 #: Map point channels of ``Batch.map[..., :]``: position, unit direction to the next point, type one-hot.
 MAP_TYPES: tuple[str, ...] = (
-    "lane", "bike_lane", "line_white", "line_yellow", "road_edge", "crosswalk", "driveway_bump", "other",
+    "lane", "bike_lane", "line_white", "line_yellow", "road_edge", "crosswalk", "driveway", "speed_bump",
+    "other",
 )
 MAP_FEATURES: tuple[str, ...] = ("x", "y", "dir_x", "dir_y") + tuple(f"is_{t}" for t in MAP_TYPES)
 
 F_A: int = len(AGENT_FEATURES)  #: agent feature size (17)
-F_M: int = len(MAP_FEATURES)  #: map point feature size (12)
+F_M: int = len(MAP_FEATURES)  #: map point feature size (13)
 
 
 @dataclass

@@ -107,8 +107,8 @@ MAP_TYPE_OF: dict[str, str] = {
     "ROAD_EDGE_SIDEWALK": "road_edge",
     "CROSSWALK": "crosswalk",
     "CROSS_WALK": "crosswalk",
-    "DRIVEWAY": "driveway_bump",
-    "SPEED_BUMP": "driveway_bump",
+    "DRIVEWAY": "driveway",
+    "SPEED_BUMP": "speed_bump",
 }
 
 #: Why a candidate target gave no sample (the keys of the skip ``Counter``).

@@ -97,7 +97,9 @@ def score_loader(predictor, loader, loss_of: Callable | None = None, keep: Calla
                 cols["nll"].append(np.full(len(batch), float(loss_of(out, batch))))
             speed, path = motion_labels(batch.target.detach().cpu().numpy(),
                                         batch.target_mask.detach().cpu().numpy())  # (B,) each
-            metas.extend(dict(x, motion=str(a), path=str(b)) for x, a, b in zip(batch.meta, speed, path))
+            v0 = batch.state0[:, 3].detach().double().cpu().numpy()  # (B,) speed at t_H, m/s
+            metas.extend(dict(x, motion=str(a), path=str(b), speed=float(v))
+                         for x, a, b, v in zip(batch.meta, speed, path, v0))
             if keep is not None:
                 keep(out, batch)
     finally:
@@ -123,8 +125,8 @@ def evaluate(
     ``{'per_sample': {metric: array}, 'meta': [...], 'groups': {group: {metric: float, 'n': int}}, 'n': N,
     'skipped': {reason: count}, 'motion': {class: {metric: float, 'n': int, 'share': float}}}`` -- the
     motion split of :mod:`pcm_lite.evaluation.motion` (each meta also holds its ``motion`` and ``path``
-    class). A ready ``dataset`` may be passed instead of re-reading ``folders``;
-    ``verbose`` prints the dataset's one-line report (samples, skips).
+    class and its ``speed`` at t_H in m/s). A ready ``dataset`` may be passed instead of re-reading
+    ``folders``; ``verbose`` prints the dataset's one-line report (samples, skips).
     """
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"evaluate: batch_size must be an integer >= 1, got {batch_size!r}")

@@ -21,6 +21,9 @@ same steps.
   (``map_radius``, or the distance of the farthest kept polyline when the sample's ``max_polylines`` were
   all used), less the largest half width. A sample with no lane or no point inside that radius has no
   value (NaN).
+* ``offroad_all_modes``: that share averaged over **all m modes** (the best mode alone can hide modes that
+  leave the road), and ``offroad_modes_25``: the share of the m modes with more than a quarter of
+  their counted points off-road (:data:`OFFROAD_MODE_SHARE`). Compare both with ``gt_offroad_rate``.
 * ``jerk_p95`` (m/s^3): the 95th percentile over the path of |jerk|, the third difference of the 10 Hz
   positions / dt^3, the anchor position (0, 0) at t_H prepended (so a jump away from the present counts).
 * ``curvrate_p95`` (1/(m s)): the 95th percentile of |d kappa / dt|, kappa = (v x a) / |v|^3 from central
@@ -45,17 +48,21 @@ from pcm_lite.data.batch import MAP_FEATURES
 #: metric keys, in the column order of the paper's tables (every table, JSON and CSV of the package uses it)
 METRICS: tuple[str, ...] = (
     "minADE6", "minFDE6", "brier_minFDE", "miss_rate",
-    "offroad_rate", "gt_offroad_rate", "jerk_p95", "gt_jerk_p95", "curvrate_p95", "gt_curvrate_p95",
+    "offroad_rate", "gt_offroad_rate", "offroad_all_modes", "offroad_modes_25",
+    "jerk_p95", "gt_jerk_p95", "curvrate_p95", "gt_curvrate_p95",
 )
 #: column headers used in markdown tables
 METRIC_LABELS: dict[str, str] = {
     "minADE6": "minADE6", "minFDE6": "minFDE6", "brier_minFDE": "brier-minFDE", "miss_rate": "Miss Rate",
     "offroad_rate": "Off-road", "gt_offroad_rate": "GT off-road",
+    "offroad_all_modes": "Off-road, all modes", "offroad_modes_25": "Modes > 25 % off-road",
     "jerk_p95": "Jerk p95 (m/s³)", "gt_jerk_p95": "GT jerk p95",
     "curvrate_p95": "Curv. rate p95 (1/(m·s))", "gt_curvrate_p95": "GT curv. rate p95",
 }
 #: metrics that a sample may lack while it still counts for the others (no lane in its map, too few steps)
 PARTIAL_METRICS: frozenset[str] = frozenset(METRICS[4:])
+#: a mode with more than this share of its counted points off-road counts in ``offroad_modes_25``
+OFFROAD_MODE_SHARE: float = 0.25
 #: metres: the half width of a lane whose file gives none (a 3.5 m lane, the common urban width)
 DEFAULT_HALF_WIDTH: float = 1.75
 #: m/s: below this speed a step's curvature is not measured
@@ -237,9 +244,30 @@ def compute_metrics(
                                                          map_radius)
         else:
             out[prefix + "offroad_rate"] = nan
+        if not prefix:
+            out["offroad_all_modes"], out["offroad_modes_25"] = _offroad_modes(
+                traj, mask, map_feats, map_mask, map_half_width, map_radius)
         out[prefix + "jerk_p95"] = jerk_p95(path, mask, dt)
         out[prefix + "curvrate_p95"] = curvature_rate_p95(path, mask, dt)
     return {k: torch.where(empty, nan, out[k]) for k in METRICS}
+
+
+def _offroad_modes(traj, mask, map_feats, map_mask, map_half_width, map_radius):
+    """``(share of all modes' points off-road, share of modes > OFFROAD_MODE_SHARE off-road)``, each ``(B,)``
+    (NaN without a map or where nothing counts); ``traj (B, m, T, 2)``, ``mask (B, T)``."""
+    B, m, T, _ = traj.shape
+    if map_feats is None or map_mask is None:
+        nan = torch.full((B,), math.nan, device=traj.device)
+        return nan, nan.clone()
+    rep = lambda x: None if x is None else x.repeat_interleave(m, dim=0)  # noqa: E731 (B m, ...)
+    share = offroad_share(traj.reshape(B * m, T, 2), rep(mask), rep(map_feats), rep(map_mask),
+                          rep(map_half_width), map_radius).view(B, m)  # (B, m), NaN where nothing counts
+    ok = torch.isfinite(share)
+    n = ok.sum(-1)  # (B,)
+    pooled = torch.where(ok, share, torch.zeros_like(share)).sum(-1) / n.clamp(min=1)
+    bad = (ok & (share > OFFROAD_MODE_SHARE)).sum(-1).float() / n.clamp(min=1)
+    none = torch.full_like(pooled, math.nan)
+    return torch.where(n > 0, pooled, none), torch.where(n > 0, bad, none)
 
 
 def _as_array(v) -> np.ndarray:

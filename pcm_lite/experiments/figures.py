@@ -277,12 +277,15 @@ def grid_shape(n: int, max_cols: int = 4) -> tuple[int, int]:
     return math.ceil(n / best), best
 
 
-def plot_predictions(batch, preds: dict[str, dict], path=None, ncols: int | None = None):
+def plot_predictions(batch, preds: dict[str, dict], path=None, ncols: int | None = None,
+                     all_modes: bool = False):
     """Fig. 3 in the agent frame: per sample, the map polylines, neighbours, the target's history, the ground
     truth and each method's best mode (the one with the smallest final displacement error).
 
-    ``preds``: ``{method name: model output dict with 'traj' (B, m, 60, >=2)}``. The grid has one panel per
-    sample (:func:`grid_shape`, or ``ncols`` columns); the legend takes a spare cell or sits below the grid.
+    ``preds``: ``{method name: model output dict with 'traj' (B, m, 60, >=2) and 'logits' (B, m)}``. The grid
+    has one panel per sample (:func:`grid_shape`, or ``ncols`` columns); the legend takes a spare cell or sits
+    below the grid. ``all_modes``: also every other mode, thin, its opacity its probability, the probability
+    written at its end where it is at least 10 %.
     """
     plt = _plt()
     B = len(batch)
@@ -314,9 +317,20 @@ def plot_predictions(batch, preds: dict[str, dict], path=None, ncols: int | None
         for name, out in preds.items():
             traj = out["traj"][i, ..., :2].detach().numpy()  # (m, T, 2)
             j = int(np.argmin(np.linalg.norm(traj[:, last_t] - tgt[i, last_t], axis=-1)))
-            (h,) = ax.plot(traj[j, :, 0], traj[j, :, 1], lw=1.8, zorder=5, color=METHOD_COLORS.get(name))
+            color = METHOD_COLORS.get(name)
+            (h,) = ax.plot(traj[j, :, 0], traj[j, :, 1], lw=1.8, zorder=5, color=color)
+            color = h.get_color()
             handles.setdefault(f"{name} (best of {traj.shape[0]} modes)", h)
             pts.append(traj[j])
+            if all_modes and "logits" in out:
+                prob = torch.softmax(out["logits"][i].detach().float(), -1).numpy()  # (m,)
+                for k in range(traj.shape[0]):
+                    alpha = 0.2 + 0.8 * float(prob[k] / max(prob.max(), 1e-9))
+                    ax.plot(traj[k, :, 0], traj[k, :, 1], lw=0.9, zorder=4.5, color=color, alpha=alpha)
+                    if prob[k] >= 0.1:
+                        ax.annotate(f"{100 * prob[k]:.0f}%", traj[k, -1], fontsize=6, color=color,
+                                    xytext=(2, 2), textcoords="offset points", zorder=6)
+                pts.append(traj.reshape(-1, 2))
         allp = np.concatenate(pts)
         lo, hi = allp.min(0), allp.max(0)
         c, r = (lo + hi) / 2, max(float((hi - lo).max()) / 2 + 8.0, 15.0)
@@ -330,7 +344,9 @@ def plot_predictions(batch, preds: dict[str, dict], path=None, ncols: int | None
     spare = [axes[k // ncols][k % ncols] for k in range(B, nrows * ncols)]
     for ax in spare:
         ax.axis("off")
-    fig.suptitle("Unseen test sets: best of the modes vs ground truth (target frame, metres)")
+    fig.suptitle("Unseen test sets: " + ("every mode (opacity and label: its probability; bold: the best)"
+                                         if all_modes else "best of the modes") +
+                 " vs ground truth (target frame, metres)")
     fig.tight_layout()
     if spare:
         spare[0].legend(list(handles.values()), list(handles), loc="center", fontsize=8, frameon=False)
@@ -370,10 +386,12 @@ def _pick_scenes(test_sets: dict[str, Path], cfg, n_scenes: int) -> list[dict]:
 
 
 def qualitative_figure(
-    checkpoints: dict[str, Path], test_sets: dict[str, Path], path: Path, n_scenes: int = 4
+    checkpoints: dict[str, Path], test_sets: dict[str, Path], path: Path, n_scenes: int = 4,
+    all_modes: bool = True,
 ) -> Path:
-    """Fig. 3 at laptop scale: the same unseen scenes, the best mode (min-FDE) of PCM-lite, Wayformer-lite and
-    CTRV against the ground truth, drawn in the target's frame over the batch's map polylines.
+    """Fig. 3 at laptop scale: the same unseen scenes, the modes of PCM-lite, Wayformer-lite and CTRV (the
+    best one, min-FDE, bold; ``all_modes``: every mode, see :func:`plot_predictions`) against the ground
+    truth, drawn in the target's frame over the batch's map polylines.
 
     Scenes are chosen deterministically: per unseen city, the samples whose ground truth turns the most
     (largest lateral end displacement), one per scenario, taken from the cities in turn so that each city
@@ -390,7 +408,7 @@ def qualitative_figure(
         for name, (model, _, _) in loaded.items():
             preds[name] = model.eval()(batch)
         preds["CTRV"] = make_baseline("ctrv", cfg.model.num_modes)(batch)
-    return plot_predictions(batch, preds, path)
+    return plot_predictions(batch, preds, path, all_modes=all_modes)
 
 
 def plot_overlap(hists: dict[str, dict[str, np.ndarray]], source: str, bins: dict[str, np.ndarray],

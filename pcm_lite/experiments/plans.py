@@ -36,7 +36,7 @@ from pcm_lite.config import Config, get_config
 from pcm_lite.data.shards import is_cache
 from pcm_lite.data.synthetic import make_dataset, make_styled_dataset
 from pcm_lite.data.synthetic.cities import CITIES
-from pcm_lite.data.synthetic.domains import DATASETS, SOURCE, TARGETS
+from pcm_lite.data.synthetic.domains import DATASET_VERSION, DATASETS, SOURCE, TARGETS
 
 #: table row name -> model variant (:data:`pcm_lite.model.pcm.MODEL_VARIANTS`) for learned methods
 LEARNED: dict[str, str] = {"PCM-lite": "pcm", "Wayformer-lite": "wayformer"}
@@ -79,7 +79,11 @@ class Plan:
     folders: dict | None = None  #: {city or dataset: {"train": folder, "test": folder}} for data="folders"
     n_train: int = 0
     n_test: int = 0
-    data_seed: int = 1000  #: generator seed of the train split; the test split uses data_seed + 1 (disjoint)
+    data_seed: int = 1000  #: generator seed of the train split; the test splits use data_seed + test_offset
+    #: which test scenes the zero-shot protocol reads: 1 = the development test sets (data_seed + 1, on which
+    #: designs were compared and that the notebooks show), 2 = the final test sets (data_seed + 2), which only
+    #: the full ``pcm-lite reproduce`` and the shipped models' records read
+    test_offset: int = 1
     preset: str = "lite"
     model_overrides: dict = field(default_factory=dict)
     feature_overrides: dict = field(default_factory=dict)
@@ -139,8 +143,10 @@ def full_plan() -> Plan:
         ablation_seeds=[0, 1, 2],
         sweep_seeds=[0],
         k_values=[0.2, 0.4, 0.5, 0.6, 0.8],
-        lambda_values=[0.0, 0.25, 0.5, 0.75, 1.0],
-        epochs=20,
+        lambda_values=[0.0, 0.01, 0.1, 1.0, 10.0, 100.0],
+        epochs=30,
+        train_overrides={"patience": 4},
+        test_offset=2,
         data="generate",
         n_train=400,
         n_test=30,
@@ -251,7 +257,8 @@ def prepare_datasets(plan: Plan, workdir: Path | None = None, jobs: int = 1,
 
     The source dataset gets a train split (``plan.n_dataset_train`` scenarios, seed ``plan.data_seed``) and
     a test split; every target gets a test split only (``plan.n_dataset_test`` scenarios, seed
-    ``data_seed + 1``: disjoint from training). ``train=False``: test splits only. Folders live under
+    ``data_seed + plan.test_offset``: disjoint from training; see :attr:`Plan.test_offset`). ``train=False``:
+    test splits only. Folders live under
     ``workdir`` or :func:`pcm_lite.paths.cache_dir`.
     """
     targets = list(plan.targets) if plan.targets is not None else list(TARGETS)
@@ -261,12 +268,15 @@ def prepare_datasets(plan: Plan, workdir: Path | None = None, jobs: int = 1,
     base = Path(workdir) if workdir is not None else paths.cache_dir() / "reproduce_data"
     out: dict[str, dict[str, Path]] = {}
     for name in [SOURCE.name, *targets]:
-        splits = [("test", plan.n_dataset_test, plan.data_seed + 1)]
+        if plan.test_offset not in (1, 2):
+            raise ValueError(f"Plan.test_offset must be 1 (development tests) or 2 (final tests), "
+                             f"got {plan.test_offset!r}")
+        splits = [("test", plan.n_dataset_test, plan.data_seed + plan.test_offset)]
         if name == SOURCE.name and train:
             splits.insert(0, ("train", plan.n_dataset_train, plan.data_seed))
         out[name] = {}
         for split, n, seed in splits:
-            db = base / f"dataset-{name}_{split}_n{n}_seed{seed}"
+            db = base / f"dataset-{name}_{split}_n{n}_seed{seed}_v{DATASET_VERSION}"
             if not _has_db(db):
                 if db.exists():
                     shutil.rmtree(db)

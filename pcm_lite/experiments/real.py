@@ -26,17 +26,28 @@ import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from pcm_lite.data.dataset import ScenarioDataset, scene_key, shared_scenes
 from pcm_lite.data.scenarionet import read_dataset_summary, read_scenario, resolve_databases
 from pcm_lite.evaluation.evaluate import evaluate, make_baseline
 from pcm_lite.evaluation.metrics import METRIC_LABELS, METRICS
 from pcm_lite.evaluation.motion import PAPER_METRICS, PATH_CLASSES, SPEED_CLASSES
+from pcm_lite.evaluation.probes import RolloutOnly
 from pcm_lite.experiments.plans import LEARNED, PHYSICS, Plan
 from pcm_lite.experiments.runs import variant_config
-from pcm_lite.experiments.tables import mean_std, write_table
+from pcm_lite.experiments.tables import mean_std, scene_bootstrap, write_table
 from pcm_lite.model.checkpoint import load_checkpoint
 from pcm_lite.training.loop import train
 
+#: ablation variant -> row name in the real-data headline
+ABLATION_NAMES: dict[str, str] = {"pcm_no_dis": "PCM w/o disentangle", "pcm_no_ode": "PCM w/o ODE"}
+ROLLOUT_ROW = "PCM-lite, rollouts only"  #: PCM-lite's neural-ODE rollouts with the decoder's correction off
+#: speed bins (m/s at t_H) of the real-data split: [lo, hi)
+SPEED_BINS: tuple[tuple[str, float, float], ...] = (
+    ("< 2 m/s", 0.0, 2.0), ("2-8 m/s", 2.0, 8.0), (">= 8 m/s", 8.0, math.inf))
+HEADLINE_METRICS: tuple[str, ...] = ("minADE6", "minFDE6", "brier_minFDE", "miss_rate", "offroad_rate",
+                                     "offroad_all_modes", "offroad_modes_25", "gt_offroad_rate")
 #: the plain warning every real-data table carries
 SMOKE_WARNING = (
     "**SMOKE CHECK, NOT A BENCHMARK.** {scenes} real scenes ({samples} samples): far too few to rank "
@@ -115,17 +126,62 @@ def _motion_rows(results: dict) -> list[dict]:
     return rows
 
 
+def _per_sample_mean(evals: list[dict], metric: str) -> np.ndarray:
+    """One metric per sample, averaged over the seeds' evaluations of the same samples: ``(N,)``."""
+    return np.nanmean(np.stack([np.asarray(e["per_sample"][metric], dtype=float) for e in evals]), axis=0)
+
+
+def headline_rows(results: dict, reference: str = "Wayformer-lite") -> tuple[list[dict], list[dict]]:
+    """The real-data headline: ``(rows, speed rows)``.
+
+    ``rows``: per domain and method, the metrics (mean over seeds), the scenes and samples, and the
+    difference of minFDE6 to ``reference`` with a 95 % interval from resampling scenes
+    (:func:`pcm_lite.experiments.tables.scene_bootstrap`; per sample, each method's seed mean).
+    ``speed rows``: per domain and speed bin at t_H (:data:`SPEED_BINS`), samples and each method's minFDE6.
+    """
+    rows, speed_rows = [], []
+    methods = list(results)
+    for dom in results[methods[0]]:
+        metas = results[methods[0]][dom][0]["meta"]
+        scenes = [scene_key(m) for m in metas]
+        ref = _per_sample_mean(results[reference][dom], "minFDE6") if reference in results else None
+        for name in methods:
+            evals = results[name][dom]
+            row = {"domain": dom, "method": name, "n": len(metas), "scenes": len(set(scenes)),
+                   "seeds": len(evals)}
+            for k in HEADLINE_METRICS:
+                vals = [e["groups"].get("all", {}).get(k, math.nan) for e in evals]
+                row[k] = mean_std(vals) if len(vals) > 1 else vals[0]
+            if ref is not None and name != reference:
+                d, lo, hi = scene_bootstrap(_per_sample_mean(evals, "minFDE6") - ref, scenes)
+                row["vs_ref"] = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+            else:
+                row["vs_ref"] = "–"
+            rows.append(row)
+        speed = np.asarray([m.get("speed", math.nan) for m in metas], dtype=float)
+        for label, lo, hi in SPEED_BINS:
+            sel = (speed >= lo) & (speed < hi)
+            row = {"domain": dom, "speed": label, "n": int(sel.sum())}
+            for name in methods:
+                v = _per_sample_mean(results[name][dom], "minFDE6")[sel]
+                row[name] = float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
+            speed_rows.append(row)
+    return rows, speed_rows
+
+
 def _baselines(cfg) -> dict[str, tuple[list, list]]:
     return {name: ([make_baseline(b, cfg.model.num_modes)], [cfg]) for name, b in PHYSICS.items()}
 
 
 def real_tables(plan: Plan, reg, zs_keys: dict, folders: Sequence[str | Path], out_dir: Path,
-                note: str = "", progress: bool = True) -> dict[str, dict]:
+                note: str = "", progress: bool = True, abl_keys: dict | None = None) -> dict[str, dict]:
     """Write the sim-to-real, real-to-real and motion tables for the real ``folders`` (module docstring).
 
     ``reg`` / ``zs_keys``: the reproduction's :class:`pcm_lite.experiments.runs.RunRegistry` and its zero-shot
-    run keys ``{method: {seed: key}}``. ``note``: the plan's smoke-run note. Returns ``{stem: write_table
-    result}``.
+    run keys ``{method: {seed: key}}``; ``abl_keys`` ``{variant: {seed: key}}`` adds the ablation variants to
+    the headline (``real_headline``: every model, PCM-lite's rollouts alone, the baselines, intervals of the
+    difference to Wayformer-lite, and ``real_speed``, minFDE6 by speed bin). ``note``: the plan's smoke-run
+    note. Returns ``{stem: write_table result}``.
     """
     out_dir = Path(out_dir)
     cfg = plan.base_config()
@@ -150,7 +206,29 @@ def real_tables(plan: Plan, reg, zs_keys: dict, folders: Sequence[str | Path], o
         loaded = [load_checkpoint(Path(reg.get(k)["run_dir"]) / "best.pt") for k in keys.values()]
         learned[name] = ([m for m, _, _ in loaded], [c for _, c, _ in loaded])
     sim = _evaluate_all({**learned, **_baselines(cfg)}, cfg, datasets)
-    written = {"real_sim_to_real": write_table(
+    extra = {}
+    if "PCM-lite" in learned and learned["PCM-lite"][1][0].model.use_ode:
+        extra[ROLLOUT_ROW] = ([RolloutOnly(m) for m in learned["PCM-lite"][0]], learned["PCM-lite"][1])
+    for variant, keys in (abl_keys or {}).items():
+        if variant in ABLATION_NAMES:
+            loaded = [load_checkpoint(Path(reg.get(k)["run_dir"]) / "best.pt") for k in keys.values()]
+            extra[ABLATION_NAMES[variant]] = ([m for m, _, _ in loaded], [c for _, c, _ in loaded])
+    every = {**{k: v for k, v in sim.items() if k in learned}, **_evaluate_all(extra, cfg, datasets),
+             **{k: v for k, v in sim.items() if k not in learned}}
+    head, speed = headline_rows(every)
+    hcols = [("domain", "test domain"), ("method", "Method"), ("n", "samples"), ("scenes", "scenes"),
+             *[(k, METRIC_LABELS[k]) for k in HEADLINE_METRICS],
+             ("vs_ref", "minFDE6 − Wayformer-lite [95 % CI, scenes resampled]"), ("seeds", "seeds")]
+    written_head = {
+        "real_headline": write_table(
+            head, hcols, out_dir, "real_headline",
+            f"Real recordings, zero-shot: trained on the generated {reg.source} dataset (every model of the "
+            "ablation, PCM-lite's rollouts alone, the physics baselines)", warning),
+        "real_speed": write_table(
+            speed, [("domain", "test domain"), ("speed", "speed at t_H"), ("n", "samples"),
+                    *[(name, f"{name} minFDE6") for name in every]], out_dir, "real_speed",
+            "Real recordings by the target's speed at t_H: samples and minFDE6", warning)}
+    written = {**written_head, "real_sim_to_real": write_table(
         _rows(sim), cols, out_dir, "real_sim_to_real",
         f"Sim-to-real: trained on the generated {reg.source} dataset, evaluated on real data", warning)}
 

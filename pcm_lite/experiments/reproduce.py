@@ -28,6 +28,7 @@ from pcm_lite.config import get_config
 from pcm_lite.data.synthetic.domains import SOURCE
 from pcm_lite.data.testing import random_batch
 from pcm_lite.evaluation.evaluate import fmt, make_baseline
+from pcm_lite.experiments import causal
 from pcm_lite.experiments import figures as viz_results
 from pcm_lite.experiments.figures import qualitative_figure
 from pcm_lite.experiments.plans import ABLATION_ROWS, LEARNED, PHYSICS, Plan, prepare_data, prepare_datasets
@@ -223,6 +224,10 @@ def reproduce(
             quick_note,
         )
         viz_results.plot_ablation(rows, fig_dir / "ablation.png")
+    if "probes" not in skip and plan.data != "folders":
+        t_probe = time.perf_counter()
+        written.update(_causal_tables(plan, reg, zs_keys, abl_keys, lam_keys, data, out_dir, quick_note))
+        walls["spurious test and probes"] = time.perf_counter() - t_probe
     sweeps = (
         ("k", "k", plan.k_values, k_keys, "k_sensitivity", "Domain-invariant fraction k (Table IV)"),
         ("lambda", "λ", plan.lambda_values, lam_keys, "lambda_sensitivity", "Weight λ of L_do (Fig. 4)"),
@@ -252,7 +257,8 @@ def reproduce(
 
     if real:  # real folders as unseen domains of every zero-shot model and baseline
         t = time.perf_counter()
-        written.update(real_tables(plan, reg, zs_keys, real, out_dir, quick_note, progress=progress))
+        written.update(real_tables(plan, reg, zs_keys, real, out_dir, quick_note, progress=progress,
+                                   abl_keys=abl_keys))
         walls["real data"] = time.perf_counter() - t
 
     if "manoeuvre" not in skip:  # where the zero-shot error lies: minFDE6 by city and manoeuvre
@@ -488,6 +494,33 @@ def latency_rows(plan: Plan) -> list[dict]:
             st = time_call(lambda m=base, x=batch: m(x), plan.latency_repeats, 2)
         rows.append({"method": name, "ms": st["median_ms"], "p90": st["p90_ms"], "params": 0})
     return rows
+
+
+def _causal_tables(plan, reg, zs_keys, abl_keys, lam_keys, data, out_dir, note) -> dict[str, dict]:
+    """The spurious-feature test and the latent probes (:mod:`pcm_lite.experiments.causal`)."""
+    cfg = plan.base_config()
+    tests = {c: d["test"] for c, d in data.items()}
+    names = {"pcm_no_dis": "PCM w/o disentangle", "pcm_no_ode": "PCM w/o ODE"}
+    methods = {**zs_keys, **{names[v]: k for v, k in abl_keys.items() if v in names}}
+    baselines = {n: make_baseline(b, cfg.model.num_modes) for n, b in PHYSICS.items()}
+    written = {}
+    rows, verdict = causal.spurious_rows(reg, methods, baselines, tests, cfg)
+    if rows:
+        written["spurious"] = write_table(
+            rows, causal.SPURIOUS_COLUMNS, out_dir, "spurious",
+            "The spurious-feature test: the marking is the source's only stop cue and random in the target",
+            " ".join(x for x in (verdict, note) if x))
+    probe_test = tests.get("all", tests[next(iter(tests))])
+    variants = {"PCM-lite": zs_keys.get("PCM-lite", {}),
+                **{names[v]: k for v, k in abl_keys.items() if v in names},
+                **{f"PCM-lite, λ = {lam:g}": k for lam, k in lam_keys.items()}}
+    variants = {n: k for n, k in variants.items() if k}
+    if variants:
+        written["latent_probes"] = write_table(
+            causal.latent_rows(reg, variants, probe_test, cfg), causal.LATENT_COLUMNS, out_dir,
+            "latent_probes", "Which half of Z_M do the predictions use? Mean squared shift of the predicted "
+            f"means when one half is redrawn from N(0, I), on the {probe_test.name} test set", note)
+    return written
 
 
 def write_summary(

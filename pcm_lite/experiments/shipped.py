@@ -24,11 +24,12 @@ from pathlib import Path
 import torch
 
 from pcm_lite import paths
-from pcm_lite.data.synthetic.domains import SOURCE
+from pcm_lite.data.synthetic.domains import DATASET_VERSION, SOURCE
 from pcm_lite.experiments.plans import LEARNED, Plan, prepare_datasets
 from pcm_lite.experiments.runs import evaluate_cities, run_key, variant_config
 from pcm_lite.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from pcm_lite.training.loop import train, training_threads
+from pcm_lite.training.resume import run_finished
 from pcm_lite.utils import atomic_write_text
 
 #: variant -> the name tables and notebooks use (the four rows of the ablation)
@@ -40,8 +41,13 @@ SHIPPED: dict[str, str] = {
 }
 assert {LEARNED["PCM-lite"], LEARNED["Wayformer-lite"]} <= set(SHIPPED)
 #: how the shipped models are made: the full reproduction's source data (400 generated scenarios of the
-#: source dataset, generator seed 1000), training seed 0, 20 epochs of the lite preset
-RECIPE: dict[str, int] = {"n_train": 400, "data_seed": 1000, "seed": 0, "epochs": 20, "n_test": 12}
+#: source dataset, generator seed 1000), training seed 0, the lite preset for at most 30 epochs with early
+#: stopping (patience 4); their records hold the metrics on the full reproduction's final test sets (40
+#: scenarios of every dataset, generator seed 1002), the README's
+RECIPE: dict[str, int] = {"n_train": 400, "data_seed": 1000, "seed": 0, "epochs": 30, "patience": 4,
+                          "n_test": 40, "test_offset": 2}
+#: the notebooks' test sets: 12 scenarios of every dataset from the development seed (1001)
+COURSE_TESTS: dict[str, int] = {"n_test": 12, "test_offset": 1}
 REMAKE = "pcm-lite checkpoints make"  #: the one command that remakes every shipped file
 TOLERANCE = 1e-4  #: |recorded - re-evaluated| allowed for every metric but the finite-difference ones
 #: Jerk and curvature rate are third and second differences of float32 positions over dt = 0.1 s: they
@@ -51,16 +57,28 @@ DIFFERENCE_METRICS = frozenset({"jerk_p95", "gt_jerk_p95", "curvrate_p95", "gt_c
 DIFFERENCE_RTOL = 1e-2  #: |recorded - re-evaluated| / |recorded| allowed for :data:`DIFFERENCE_METRICS`
 
 
-def recipe_plan(n_test: int | None = None) -> Plan:
+def recipe_plan(n_test: int | None = None, test_offset: int | None = None) -> Plan:
     """The plan whose data and config :data:`RECIPE` describes (lite preset, every target dataset)."""
     return Plan(name="shipped", epochs=RECIPE["epochs"], n_dataset_train=RECIPE["n_train"],
-                n_dataset_test=n_test or RECIPE["n_test"], data_seed=RECIPE["data_seed"])
+                n_dataset_test=n_test or RECIPE["n_test"], data_seed=RECIPE["data_seed"],
+                train_overrides={"patience": RECIPE["patience"]},
+                test_offset=test_offset or RECIPE["test_offset"])
+
+
+def record_test_sets(targets: Sequence[str] | None = None) -> dict[str, Path]:
+    """``{dataset: test folder}``: the final test sets (:data:`RECIPE`) on which the shipped metrics were
+    recorded (generated once and cached); ``targets`` picks some."""
+    plan = recipe_plan()
+    if targets is not None:
+        plan.targets = [t for t in targets if t != SOURCE.name]
+    data = prepare_datasets(plan, train=False)
+    return {name: d["test"] for name, d in data.items()}
 
 
 def course_test_sets(targets: Sequence[str] | None = None) -> dict[str, Path]:
-    """``{dataset: test folder}``: the source's and every target's 12 test scenarios (generated in a few
-    seconds and cached), on which the shipped metrics were recorded; ``targets`` picks some."""
-    plan = recipe_plan()
+    """``{dataset: test folder}``: the notebooks' development test sets (:data:`COURSE_TESTS`, 12 scenarios of
+    every dataset, generated in a few seconds and cached); ``targets`` picks some."""
+    plan = recipe_plan(**COURSE_TESTS)
     if targets is not None:
         plan.targets = [t for t in targets if t != SOURCE.name]
     data = prepare_datasets(plan, train=False)
@@ -125,7 +143,7 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
     ``max_rel_diff``) within :data:`DIFFERENCE_RTOL` (relative).
     """
     model, cfg, record = load_shipped(variant, folder)
-    tests = tests or course_test_sets([t for t in record["metrics"]])
+    tests = tests or record_test_sets([t for t in record["metrics"]])
     now = evaluate_cities(model, cfg, {t: tests[t] for t in record["metrics"] if t in tests})
     worst, worst_rel, where, ok = 0.0, 0.0, "", set(now) == set(record["metrics"])
     for t, rec in record["metrics"].items():
@@ -152,7 +170,7 @@ def _finished(run_dir: Path) -> bool:
         last = read_checkpoint(run_dir / "last.pt", resumable=True)
     except (OSError, CheckpointError):
         return False
-    return int(last["global_step"]) >= int(last["total_steps"])
+    return run_finished(last)
 
 
 def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tuple(SHIPPED),
@@ -188,7 +206,7 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
             history = json.loads((run_dir / "history.json").read_text())
             res = {"best_metrics": min(history, key=lambda h: h.get("val_brier_minFDE", math.inf))}
         elif reused is None:
-            res = train(cfg, [train_folder], out_dir=run_dir, model_name="pcm",
+            res = train(cfg, [train_folder], out_dir=run_dir, model_name=variant,
                         resume=run_dir / "last.pt" if (run_dir / "last.pt").is_file() else None,
                         threads=threads, progress=progress)
         else:
@@ -210,10 +228,12 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
                            f"the seed-0 {variant} run of `pcm-lite reproduce` ({reused.name}), same recipe"),
             "data": {"dataset": SOURCE.name, "train_scenarios": RECIPE["n_train"],
                      "generator_seed": RECIPE["data_seed"], "test_scenarios_per_dataset": RECIPE["n_test"],
-                     "test_generator_seed": RECIPE["data_seed"] + 1,
+                     "test_generator_seed": RECIPE["data_seed"] + RECIPE["test_offset"],
+                     "dataset_version": DATASET_VERSION,
                      "samples": samples, "val_fraction": cfg2.train.val_fraction},
             "seed": RECIPE["seed"],
             "epochs": RECIPE["epochs"],
+            "epochs_run": len(json.loads((run_dir / "history.json").read_text())),
             "best_epoch": (res.get("best_metrics") or {}).get("epoch"),
             "config": cfg2.to_dict(),
             "sha256": sha256_of(pt),

@@ -26,6 +26,27 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
 
 
+def scene_bootstrap(values: Sequence[float], scenes: Sequence[str], draws: int = 2000,
+                    seed: int = 0) -> tuple[float, float, float]:
+    """``(mean, lo, hi)``: the mean of per-sample ``values`` and its 95 % interval from resampling whole
+    scenes with replacement (samples of one recording are not independent). NaN values are left out; with
+    one scene the interval is that scene's mean twice (no spread can be measured)."""
+    v = np.asarray(values, dtype=float)
+    sc = np.asarray(scenes, dtype=object)
+    ok = np.isfinite(v)
+    v, sc = v[ok], sc[ok]
+    if v.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    names = sorted(set(sc))
+    sums = np.array([v[sc == n].sum() for n in names])
+    counts = np.array([(sc == n).sum() for n in names], dtype=float)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(names), size=(draws, len(names)))  # (draws, scenes)
+    boot = sums[pick].sum(-1) / counts[pick].sum(-1)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return float(v.mean()), float(lo), float(hi)
+
+
 def unseen_mean(per_city: dict[str, dict], source: str, metric: str) -> float:
     """Equal-weight mean over the unseen cities (every city except ``source``) of one metric (NaN where a
     city lacks it)."""

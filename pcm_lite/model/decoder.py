@@ -9,7 +9,8 @@
           q <- q + SelfAttn(q)        among the m modes
           q <- q + FFN(q) ]
     Y = Linear(q)  -> (mu_x, mu_y, log sigma_x, log sigma_y, rho) x 60 steps, plus one logit per mode
-                      (mu of the residual head: rollout + Phi W_c q, Phi a fixed cubic B-spline basis)
+                      (mu: the rollout with its heading and speed corrected by Phi W_c q, integrated;
+                       Phi a fixed cubic B-spline basis)
 
 Decisions where the paper is silent (quoted in notebook 05):
 
@@ -17,29 +18,29 @@ Decisions where the paper is silent (quoted in notebook 05):
   cos theta, v / 10 m/s)`` and flattened (60 x 5 = 300 numbers); a 2-layer MLP maps it to d, and a learned
   per-mode embedding e_j is added so that two modes with similar rollouts still get distinct queries.
   The rollout is *not* detached: the ODE learns from the losses through the queries (and the residual).
-* **Residual on the rollout** (``cfg.ode_residual``, default True): ``mu = S_j[..., :2] + 20 m * offset_j``,
-  the offset's weights start at zero, so an untrained decoder predicts exactly the physics rollout and
-  training learns corrections. With ``ode_residual=False`` (the paper's literal "final linear projection
+* **Residual on the rollout** (``cfg.ode_residual``, default True): mu is the rollout S_j corrected by the
+  head (how: the next bullet), the correction's weights start at zero, so an untrained decoder predicts
+  exactly the physics rollout and training learns corrections. With ``ode_residual=False`` (the paper's literal "final linear projection
   to produce Y") the head predicts ``mu = 20 m * out`` directly and the rollout only shapes the queries.
-* **A smooth residual** (``cfg.residual_basis``, default ``"bspline"``, :class:`SplineResidualHead`). The
-  offset is a clamped cubic B-spline over the horizon: ``offset_j = Phi c_j``, ``Phi`` (60, K) fixed,
-  ``c_j = W_c q_j + b_c`` K = ``cfg.residual_basis_size`` (8) control points per axis, the spline's first
-  two control points pinned to 0 so that the offset and its rate are 0 at t_H: the path leaves the present
-  position with the measured velocity, which the rollout already has. This is
-  still the paper's final linear projection of the causal attention output (Y = W q with W = Phi W_c),
-  restricted to a K-dimensional space of smooth paths: a cubic spline has a piecewise-constant third
-  derivative, so the residual cannot add step-to-step noise (the 60 free offsets of ``"per_step"``, the
-  head before, let the trained best modes zig-zag around the smooth rollout). Why a B-spline: each
-  control point acts locally (about 2 s around its knot), so a near-term correction does not bend the far
-  end; the basis sums to 1, so a control point is an offset in units of 20 m; and the neural ODE stays
-  the paper's (no context-dependent controls, one rollout shared by both branches). ``log sigma`` and
-  ``rho`` stay per step: they do not move the path, and per-step uncertainty is what the GMM loss
-  calibrates. ``"per_step"`` keeps the older head (checkpoints made before this choice load with it);
-  direct heads (Wayformer-lite, ``pcm_no_ode``, ``pcm_direct``) are per-step either way.
-  Every head's mu rows start at zero (a direct head then first predicts a standing car): with nn.Linear's
-  random init each of the 60 steps gets its own ~12 m offset, and 20 epochs of training left
-  Wayformer-lite's best modes zig-zagging around the path (the full plan of ``pcm-lite reproduce``, before
-  this init; the README gives both runs' numbers).
+* **Drivable modes** (``cfg.residual_basis``, default ``"control"``, :class:`ControlResidualHead`): a
+  deviation from the paper. Its "final linear projection to produce Y" adds the head's output to the
+  positions; here the head's output corrects each rollout's *heading and speed*, and the positions are
+  integrated from them (``theta = theta_S + (pi/2) tanh(Phi c_theta)``, ``v = max(v_S + 10 m/s Phi c_v,
+  0)``, ``p = p_S + int (v e(theta) - v_S e(theta_S)) dt``). Every mode is then a path a car can drive: its
+  tangent is its heading, it never runs backwards, a car at rest does not slide sideways, and an error of
+  the correction costs what a steering or throttle error costs at that speed. Why: on real recordings the
+  map-frame correction was the part that failed (the rollouts alone scored better than the full model on
+  nuScenes); a correction in the rollout's own frame cannot push a path sideways off the road by itself.
+  ``Phi`` is a clamped cubic B-spline over the horizon (:func:`bspline_basis`, ``cfg.residual_basis_size``
+  = 8 control points per channel, 0 with zero slope at t_H, weights zero at init: an untrained decoder
+  predicts exactly the rollout). ``"frenet"``: along- and across-track offsets in the rollout's frame, the
+  across-track one bounded to +-3.5 m. ``"bspline"``: the head before this one, the same spline as a
+  map-frame offset of the positions, ``mu = rollout + 20 m * Phi c`` (:class:`SplineResidualHead`); ``"per_step"``:
+  60 free offsets (the oldest head, which let the best modes zig-zag; checkpoints made before the spline
+  load with it). ``log sigma`` and ``rho`` stay per step: they do not move the path. Direct heads
+  (Wayformer-lite, ``pcm_no_ode``, ``pcm_direct``) are per step either way, their mu rows zero at init (a
+  standing car; with nn.Linear's random init each step got its own ~12 m offset and the best modes
+  zig-zagged).
 * **Output channels.** ``log sigma`` is the raw head output (the loss clips it to [-1.609, 5], as UniTraj
   does); ``rho = 0.5 tanh(.)`` so that it is always a valid correlation in [-0.5, 0.5], UniTraj's range.
 * **Context.** C is layer-normed once at the end of the encoder; K and V are linear maps of C (Eq. 3)
@@ -56,6 +57,8 @@ Decisions where the paper is silent (quoted in notebook 05):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import nn
@@ -69,7 +72,13 @@ from pcm_lite.model.neural_ode import NeuralODE
 from pcm_lite.physics.baselines import estimate_yaw_rate, recent_window
 
 ODE_CONTEXTS: tuple[str, ...] = ("none", "kinematic")  #: values of ModelConfig.ode_context
-RESIDUAL_BASES: tuple[str, ...] = ("bspline", "per_step")  #: values of ModelConfig.residual_basis
+#: values of ModelConfig.residual_basis: "control" and "frenet" correct the rollout in its own frame (see
+#: :class:`ControlResidualHead`), "bspline" and "per_step" add a map-frame offset to its positions
+RESIDUAL_BASES: tuple[str, ...] = ("control", "frenet", "bspline", "per_step")
+MAX_HEADING_CHANGE: float = math.pi / 2  #: rad; bound of the "control" head's heading correction
+SPEED_SCALE: float = 10.0  #: m/s per unit of the "control" head's speed correction
+MAX_LATERAL_OFFSET: float = 3.5  #: m; bound of the "frenet" head's across-track offset (one lane)
+DT: float = 0.1  #: s between two predicted steps
 YAW_RATE_SCALE: float = 0.5  #: rad/s; the measured yaw rate enters the ODE MLPs divided by this
 ACCEL_SCALE: float = 3.0  #: m/s^2; the measured acceleration enters the ODE MLPs divided by this
 _AGENT_CH = {n: i for i, n in enumerate(AGENT_FEATURES)}  # channel name -> index of Batch.agents
@@ -152,6 +161,47 @@ class SplineResidualHead(nn.Module):
         """Offsets and per-step uncertainty, flattened as the per-step head's ``(..., T * 5)``."""
         rest = self.scale(h).unflatten(-1, (self.future_steps, 3))  # (..., T, 3)
         return torch.cat([self.offsets(h), rest], dim=-1).flatten(-2)  # (..., T * 5)
+
+
+class ControlResidualHead(SplineResidualHead):
+    """A correction of each mode's rollout in the rollout's own frame, so that every mode stays drivable.
+
+    Same parameters as :class:`SplineResidualHead` (``Phi (W_c h + b_c)``, zero at t_H with zero slope, zero
+    at init), read in one of two ways (``kind``):
+
+    * ``"control"``: the two channels correct the rollout's heading and speed,
+      ``theta = theta_S + (pi/2) tanh(Phi c_theta)`` and ``v = max(v_S + 10 m/s * Phi c_v, 0)``, and the
+      positions are integrated from them (trapezoid, dt = 0.1 s): ``p = p_S + int (v e(theta) - v_S
+      e(theta_S)) dt``. The path's tangent is always the heading, a car at rest does not slide sideways,
+      and a wrong correction costs what a wrong steering or throttle input costs, at the car's own speed.
+    * ``"frenet"``: the channels are an along-track offset (units of 20 m) and an across-track offset
+      bounded to +-3.5 m (one lane), both along the rollout's heading at that step.
+
+    :meth:`positions` returns the corrected positions given the rollout; the decoder uses them in place of
+    ``rollout + 20 m * offset``.
+    """
+
+    def __init__(self, d: int, future_steps: int, size: int, kind: str):
+        super().__init__(d, future_steps, size)
+        self.kind = kind
+
+    def positions(self, h: torch.Tensor, rollout: torch.Tensor) -> torch.Tensor:
+        """Corrected mode positions ``(..., T, 2)`` from ``h (..., d)`` and ``rollout (..., T, 4)``."""
+        off = self.offsets(h)  # (..., T, 2)
+        xy, theta_s, v_s = rollout[..., :2], rollout[..., 2], rollout[..., 3]  # (..., T, 2), (..., T) x 2
+        if self.kind == "frenet":
+            along = off[..., 0] * POS_SCALE  # (..., T) m
+            across = MAX_LATERAL_OFFSET * torch.tanh(off[..., 1])  # (..., T) m, bounded
+            c, s = torch.cos(theta_s), torch.sin(theta_s)
+            return xy + torch.stack([along * c - across * s, along * s + across * c], dim=-1)
+        theta = theta_s + MAX_HEADING_CHANGE * torch.tanh(off[..., 0])  # (..., T)
+        v = (v_s + SPEED_SCALE * off[..., 1]).clamp(min=0.0)  # (..., T) never backwards
+        vel = torch.stack([v * torch.cos(theta), v * torch.sin(theta)], -1)  # (..., T, 2)
+        vel_s = torch.stack([v_s * torch.cos(theta_s), v_s * torch.sin(theta_s)], -1)
+        dv = vel - vel_s  # (..., T, 2): 0 at t_H (the correction starts at 0), so the first half step adds
+        # dt/2 * dv_1 and each later step dt * (dv_{t-1} + dv_t) / 2
+        prev = torch.cat([torch.zeros_like(dv[..., :1, :]), dv[..., :-1, :]], dim=-2)
+        return xy + torch.cumsum(0.5 * DT * (prev + dv), dim=-2)
 
 
 def rollout_features(rollout: torch.Tensor) -> torch.Tensor:
@@ -251,6 +301,9 @@ class CausalODEDecoder(nn.Module):
         if self.residual and cfg.residual_basis == "bspline":  # final linear projection, smooth mu
             self.head = SplineResidualHead(d, future_steps, cfg.residual_basis_size)
             return
+        if self.residual and cfg.residual_basis in ("control", "frenet"):  # in the rollout's own frame
+            self.head = ControlResidualHead(d, future_steps, cfg.residual_basis_size, cfg.residual_basis)
+            return
         self.head = nn.Linear(d, future_steps * 5)  # final linear projection to Y, one row per step
         # The mu rows of the head start at zero. Residual head: the untrained decoder predicts exactly
         # the physics rollout. Direct head (Wayformer-lite, pcm_no_ode, pcm_direct): it predicts a
@@ -289,9 +342,12 @@ class CausalODEDecoder(nn.Module):
             maps["self"].append(a_s)
         h = self.norm(q)
         y = self.head(h).view(B, self.m, self.future_steps, 5)  # (B, m, T, 5)
-        mu = y[..., :2] * POS_SCALE
-        if self.residual:
-            mu = mu + rollout[..., :2]
+        if isinstance(self.head, ControlResidualHead):
+            mu = self.head.positions(h, rollout)  # (B, m, T, 2), the rollout corrected in its own frame
+        else:
+            mu = y[..., :2] * POS_SCALE
+            if self.residual:
+                mu = mu + rollout[..., :2]
         rho = RHO_LIMIT * torch.tanh(y[..., 4:5])
         traj = torch.cat([mu, y[..., 2:4], rho], dim=-1)  # (B, m, T, 5)
         out = {"traj": traj, "logits": self.logit_head(h).squeeze(-1)}  # logits (B, m)

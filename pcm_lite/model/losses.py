@@ -98,13 +98,19 @@ def gmm_loss(
     return nll_mean + ce_mean, {"nll": nll_mean, "ce": ce_mean, "winner": winner, "n": n}
 
 
-def intervention_loss(traj: torch.Tensor, traj_do: torch.Tensor, target_mask: torch.Tensor) -> torch.Tensor:
-    """L_do (Eq. 5): mean squared distance between the predicted means of the two branches.
+def intervention_loss(traj: torch.Tensor, traj_do: torch.Tensor, target_mask: torch.Tensor,
+                      reduction: str = "sum") -> torch.Tensor:
+    """L_do (Eq. 5): squared distance between the predicted means of the two branches, ``||.||^2`` the
+    squared 2-D distance of mu = (mu_x, mu_y). Gradients reach both branches.
 
-    ``(1/T) sum_j ||f(C)_j - f(C~)_j||^2`` with ``||.||^2`` the squared 2-D distance of the means
-    mu = (mu_x, mu_y), averaged over the valid future steps of every sample and over all m modes (so the
-    value does not grow with B, m or the number of masked steps). Gradients reach both branches.
+    ``reduction="mean"``: Eq. 5 as printed, ``(1/T) sum_j ||f(C)_j - f(C~)_j||^2``, averaged over the valid
+    steps. ``"sum"`` (default): summed over the valid steps of a sample, the reduction of the GMM NLL that
+    L_do is added to in Eq. 7 (summed over the steps, as UniTraj does): both terms are then per-sample sums
+    over the horizon, and the NLL of a unit Gaussian is half of this L_do. Either way averaged over the m
+    modes and the samples (the value does not grow with B or m).
     """
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"intervention_loss: reduction must be 'sum' or 'mean', got {reduction!r}")
     if traj.shape[:3] != traj_do.shape[:3]:
         raise ValueError(
             f"intervention_loss: traj {tuple(traj.shape)} and traj_do {tuple(traj_do.shape)} "
@@ -118,7 +124,10 @@ def intervention_loss(traj: torch.Tensor, traj_do: torch.Tensor, target_mask: to
     w = target_mask.to(traj.dtype)[:, None, :]  # (B, 1, T)
     sq = ((traj[..., :2] - traj_do[..., :2]) ** 2).sum(-1)  # (B, m, T)
     sq = torch.where(w > 0, sq, torch.zeros_like(sq))
-    return (sq * w).sum() / (w.sum() * m).clamp(min=1.0)
+    if reduction == "mean":
+        return (sq * w).sum() / (w.sum() * m).clamp(min=1.0)
+    used = (target_mask.sum(-1) > 0).to(traj.dtype).sum()  # samples with a valid step
+    return (sq * w).sum() / (used * m).clamp(min=1.0)
 
 
 def _field(batch, name: str):
@@ -127,7 +136,8 @@ def _field(batch, name: str):
     return getattr(batch, name)
 
 
-def pcm_loss(out: dict, batch, lambda_do: float) -> tuple[torch.Tensor, dict[str, float]]:
+def pcm_loss(out: dict, batch, lambda_do: float,
+             do_reduction: str = "sum") -> tuple[torch.Tensor, dict[str, float]]:
     """The overall objective, Eq. (7): ``GMM(Y) + GMM(Y~) + lambda * L_do(Y, Y~)``.
 
     ``out`` is the model output (``'traj'``, ``'logits'``; and ``'traj_do'`` / ``'logits_do'`` from the
@@ -145,7 +155,7 @@ def pcm_loss(out: dict, batch, lambda_do: float) -> tuple[torch.Tensor, dict[str
     gmm_do_v, l_do_v = 0.0, 0.0
     if "traj_do" in out:
         gmm_do, _ = gmm_loss(out["traj_do"], out.get("logits_do", out["logits"]), target, target_mask)
-        l_do = intervention_loss(out["traj"], out["traj_do"], target_mask)
+        l_do = intervention_loss(out["traj"], out["traj_do"], target_mask, do_reduction)
         loss = gmm + gmm_do + lambda_do * l_do
         gmm_do_v, l_do_v = float(gmm_do.detach()), float(l_do.detach())
     log = {

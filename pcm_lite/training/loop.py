@@ -61,6 +61,7 @@ from pcm_lite.training.resume import (
     config_diff,
     data_changes,
     data_fingerprint,
+    epochs_since_best,
     repair_best,
     rng_state,
     set_rng_state,
@@ -116,6 +117,8 @@ def check_train_config(cfg: Config, max_steps: int | None = None) -> None:
         ("train.num_workers", t.num_workers, integer(t.num_workers) and t.num_workers >= 0,
          "an integer >= 0"),
         ("train.seed", t.seed, integer(t.seed), "an integer"),
+        ("train.patience", t.patience, integer(t.patience) and t.patience >= 0, "an integer >= 0"),
+        ("model.do_reduction", m.do_reduction, m.do_reduction in ("sum", "mean"), "'sum' or 'mean'"),
         ("model.k", m.k, real(m.k) and 0 < m.k < 1, "a number in (0, 1)"),
         ("model.lambda_do", m.lambda_do, real(m.lambda_do) and m.lambda_do >= 0, "a number >= 0"),
         ("max_steps", max_steps, max_steps is None or (integer(max_steps) and max_steps >= 1),
@@ -130,10 +133,10 @@ def default_loss_fn(cfg: Config) -> Callable:
     """``loss_fn(out, batch)`` = Eq. (7) with ``lambda = cfg.model.lambda_do``
     (:func:`pcm_lite.model.losses.pcm_loss`)."""
 
-    lam = float(cfg.model.lambda_do)
+    lam, red = float(cfg.model.lambda_do), str(cfg.model.do_reduction)
 
     def loss_fn(out, batch):
-        return pcm_loss(out, batch, lam)
+        return pcm_loss(out, batch, lam, red)
 
     return loss_fn
 
@@ -445,8 +448,11 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
     val_nll = _val_nll_fn()
 
     stop_epoch = n_epochs if stop_after_epoch is None else min(n_epochs, int(stop_after_epoch))
+    patience = int(cfg.train.patience)
     for epoch in range(start_epoch, stop_epoch):
         if gstep >= total_steps:  # the schedule is done: no empty epochs
+            break
+        if patience and val_batches and epochs_since_best(history) >= patience:  # a resumed, stopped run
             break
         torch.manual_seed(_derived_seed(seed, epoch, 1))
         batches = epoch_batches(train_idx, bs, seed, epoch)
@@ -455,7 +461,7 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
         batches = batches[: max(0, total_steps - gstep)]
         model.train()
         bar = _progress(len(batches), f"{model_name} epoch {epoch + 1}/{n_epochs}", progress and rank == 0)
-        t_ep, seen, losses = time.perf_counter(), 0, []
+        t_ep, seen, losses, parts = time.perf_counter(), 0, [], []
         for step, batch in enumerate(_loader(train_ds, batches, collate_fn, cfg.train.num_workers)):
             t0 = time.perf_counter()
             batch = batch.to(device) if device.type != "cpu" else batch
@@ -466,6 +472,7 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
             gstep += 1
             seen += len(batch)
             losses.append(st["loss"])
+            parts.append(st["parts"])
             sps = len(batch) / max(time.perf_counter() - t0, 1e-9)
             if gstep % log_every == 0:
                 row = {"epoch": epoch + 1, "step": gstep, "loss": st["loss"], "lr": st["lr"],
@@ -482,6 +489,7 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
         rec = {"epoch": epoch + 1, "step": gstep,
                "train_loss": float(np.mean(losses)) if losses else float("nan"),
                "lr": float(sched.get_last_lr()[0]), "train_samples_per_s": seen / max(train_time, 1e-9)}
+        rec.update(_loss_terms(parts))
         if val_batches:
             vloader = _loader(val_ds, val_batches, collate_fn, cfg.train.num_workers)
             rec.update({f"val_{k}": v for k, v in validate(model, vloader, val_nll).items()})
@@ -505,6 +513,10 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
                 _print_epoch(rec)
         if world > 1:
             torch.distributed.barrier()
+        if patience and val_batches and epochs_since_best(history) >= patience:
+            if progress and rank == 0:
+                print(f"early stop: no better validation brier-minFDE for {patience} epochs", flush=True)
+            break
     best_rec = _best_record(history)
     skipped = dict(getattr(train_ds, "skipped", {}) or {})
     if val_ds is not train_ds:
@@ -515,8 +527,21 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
         "last": str(last_path), "history": history,
         "best_metrics": best_rec, "steps": gstep, "total_steps": total_steps, "epochs": n_epochs,
         "n_train": len(train_idx), "n_val": len(val_idx), "wall_s": time.perf_counter() - t_start,
-        "completed": gstep >= total_steps, "skipped": skipped,
+        "completed": gstep >= total_steps or (bool(patience) and epochs_since_best(history) >= patience),
+        "stopped_early": gstep < total_steps and bool(patience) and epochs_since_best(history) >= patience,
+        "skipped": skipped,
     }
+
+
+def _loss_terms(parts: list[dict]) -> dict:
+    """The epoch's mean GMM and L_do terms and their ratio ``L_do / GMM`` (Eq. 7's two scales side by side;
+    logged when the loss reports them)."""
+    gmm = [p["gmm"] for p in parts if "gmm" in p]
+    l_do = [p["l_do"] for p in parts if "l_do" in p]
+    if not gmm or not l_do:
+        return {}
+    g, d = float(np.mean(gmm)), float(np.mean(l_do))
+    return {"train_gmm": g, "train_l_do": d, "l_do_over_gmm": d / g if g != 0 and math.isfinite(g) else None}
 
 
 def _cpu(state: dict) -> dict:

@@ -156,3 +156,24 @@ def repair_best(best_path: Path, resume_path: Path, history: Sequence[dict], res
             return None
     return (f"{best_path} does not hold epoch {want}, the best epoch of {resume_path}; it will be written "
             "again when a later epoch improves on the best validation score")
+
+
+def run_finished(ckpt: dict) -> bool:
+    """Whether the run of a ``last.pt`` (its dict) is over: every step of its schedule ran, or early stopping
+    (its config's ``train.patience``) ended it."""
+    if int(ckpt["global_step"]) >= int(ckpt["total_steps"]):
+        return True
+    patience = int(((ckpt.get("config") or {}).get("train") or {}).get("patience", 0) or 0)
+    history = list(ckpt.get("metrics") or [])
+    return bool(patience) and epochs_since_best(history) >= patience
+
+
+def epochs_since_best(history: list[dict]) -> int:
+    """Epochs run after the one with the lowest validation brier-minFDE (0 when the last is the best or
+    nothing was validated): what early stopping (``TrainConfig.patience``) counts."""
+    scores = [h.get("val_brier_minFDE", math.nan) for h in history]
+    finite = [i for i, v in enumerate(scores) if math.isfinite(v)]
+    if not finite:
+        return 0
+    best = min(finite, key=lambda i: scores[i])
+    return len(history) - 1 - best

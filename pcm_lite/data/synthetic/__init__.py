@@ -92,7 +92,7 @@ def generate_scenario(city: str, seed: int, index: int, style: str | None = None
                     if poly is not None:
                         marks.append(poly)
             sc = write_scenario(net, sim, peds, city, seed, index, rng, WARMUP, LENGTH, CURRENT, MAP_HALF,
-                                markings=marks)
+                                markings=marks, stop_signs=st is None or st.stop_signs)
             if st is not None:
                 restyle_recording(restyle_map(sc, st, rng), st, rng)
                 sc["metadata"]["style"] = st.name

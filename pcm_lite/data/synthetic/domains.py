@@ -12,10 +12,13 @@ gentle curves, junction turns and stops all occur in each) and changes one group
 * **recording** -- tracks recorded at 2 Hz key frames and linearly interpolated to 10 Hz (what ScenarioNet's
   nuScenes converter does), more tracking noise, and a sensor range around the recording car;
 * **driving culture** -- desired speeds, time gaps, accelerations and turning speeds;
-* **a spurious map feature** -- a transverse marking (written as ``SPEED_BUMP``) that in the source lies on
-  every approach to a stop-controlled junction and nowhere else, so it predicts stopping perfectly there; in
-  the target it lies on approaches drawn at random, with no link to stopping. This is the case the paper's
-  intervention do(Z_M^-) is designed for: a model that reads "marking -> stop" is wrong in the target.
+* **a spurious map feature** -- a transverse marking (written as ``SPEED_BUMP``, a map type of its own in
+  the features) that in the source lies on every approach to a stop-controlled junction and nowhere else.
+  No dataset writes ``STOP_SIGN`` features, so in the source the marking is the map's only stop cue and
+  predicts stopping perfectly; in the ``spurious`` target it lies on approaches drawn at random, with no
+  link to stopping. This is the case the paper's intervention do(Z_M^-) is designed for: a model that reads
+  "marking -> stop" is wrong in the target. :func:`pcm_lite.evaluation.probes.without_marking` removes the
+  marking from a batch, the counterfactual twin of every scene.
 
 :data:`DATASETS` holds the source and one target per factor, plus ``all``, which shifts every factor at once.
 The generator itself (:func:`pcm_lite.data.synthetic.generate_scenario` with ``style=``) applies a style in
@@ -32,6 +35,10 @@ import numpy as np
 
 from pcm_lite.data.synthetic.cities import CITIES, CityPreset
 from pcm_lite.data.synthetic.geometry import resample
+
+#: bumped whenever the datasets' content changes (cached generated folders carry it in their names):
+#: 2 = no STOP_SIGN features in any dataset, the marking's own map type
+DATASET_VERSION: int = 2
 
 
 @dataclass(frozen=True)
@@ -84,6 +91,9 @@ class DatasetStyle:
     with probability :attr:`marking_prob`, whatever the rule; ``none``: no marking."""
     marking_prob: float = 0.3
     """Under ``random``: the chance that a junction approach gets a marking."""
+    stop_signs: bool = False
+    """Write a ``STOP_SIGN`` at stop-controlled approaches (the plain cities, no style, do). Off in every
+    dataset, so that the marking is the only map cue of a stop and the spurious test can bite."""
 
 
 SOURCE = DatasetStyle(

@@ -79,11 +79,13 @@ def write_scenario(
     current: int,
     map_half: float,
     markings: list[np.ndarray] = (),
+    stop_signs: bool = True,
 ) -> dict:
     """Assemble the raw scenario dict; raises ``ValueError`` if no vehicle is valid over the whole window.
 
     ``markings``: polygons ``(4, 2)`` in the local frame written as ``SPEED_BUMP`` features (the dataset
-    styles' marking, :mod:`pcm_lite.data.synthetic.domains`).
+    styles' marking, :mod:`pcm_lite.data.synthetic.domains`); ``stop_signs``: write a ``STOP_SIGN`` at every
+    stop-controlled approach (the dataset styles do not: there the marking is the map's only stop cue).
     """
     fr = _Frame(rng)
     dt = 0.1
@@ -157,7 +159,7 @@ def write_scenario(
     order = list(tracks)
     sdc_id = ids[sdc]
     # ------------------------------------------------------------------------------------------------ map
-    map_features = _map_features(net, fr, map_half, markings)
+    map_features = _map_features(net, fr, map_half, markings, stop_signs)
     # --------------------------------------------------------------------------------------------- metadata
     object_summary = {tid: _object_summary(tracks[tid], tid) for tid in order}
     ttp = {
@@ -251,7 +253,7 @@ def _every_second(p: np.ndarray) -> np.ndarray:
     return p.take(idx, axis=0)
 
 
-def _map_features(net: Network, fr: _Frame, map_half: float, markings=()) -> dict:
+def _map_features(net: Network, fr: _Frame, map_half: float, markings=(), stop_signs: bool = True) -> dict:
     """Lanes (with entry/exit ids), lines, edges, bike lanes, crosswalks, driveways, stop signs, markings."""
     feats: dict[str, dict] = {}
     pending: list[tuple[dict, str, np.ndarray]] = []  # geometry to move to the global frame in one go
@@ -319,7 +321,8 @@ def _map_features(net: Network, fr: _Frame, map_half: float, markings=()) -> dic
             nid += 1
     seen = set()
     for ln in net.lanes:
-        if ln.kind == "conn" and ln.must_stop and ln.in_lane in lane_ids and ln.in_lane not in seen:
+        if (stop_signs and ln.kind == "conn" and ln.must_stop and ln.in_lane in lane_ids
+                and ln.in_lane not in seen):
             seen.add(ln.in_lane)
             a = net.lanes[ln.in_lane]
             t = a.pts[-1] - a.pts[-2]
