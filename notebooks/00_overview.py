@@ -255,8 +255,9 @@ display(Image(filename=str(paths.figures_dir() / "bicycle_geometry.png"), width=
 # \Phi(\mathbf{s}_t)$, for four "modes", each with a constant yaw rate $\dot\theta$ and acceleration $a$.
 # Whatever the MLP outputs, the rollout is a kinematically feasible path of the bicycle model: the car moves
 # along its heading, turns and speeds up smoothly, never sideways. That is what the ODE query buys. It is not a
-# promise to stay on the road: the rollout sees no map, and PCM's decoder adds a learned residual on top of it
-# (a smooth spline over the 6 s, notebook 05), so a prediction can still leave the drivable area.
+# promise to stay on the road: the rollout sees no map. PCM's decoder then corrects each rollout's heading and
+# speed from the scene (a smooth spline over the 6 s, notebook 05) and integrates the path again, so every mode
+# stays a path a car can drive, but it can still leave the drivable area when the correction steers it there.
 #
 # **Predict, then run.** The "keep lane" mode ($\dot\theta = 0$, $a = 0$) is the *constant-velocity*
 # baseline that notebook 08 compares every model with. (1) How far apart are the end points of "keep lane" and

@@ -458,8 +458,9 @@ display(Markdown(
 # Which context latents does each mode read, and how do the modes look at each other? We plot, for one sample, the
 # last decoder layer's cross-attention (6 modes × $N_\ell$ latents) and the modes' self-attention (6 × 6), averaged
 # over heads -- first for an untrained lite PCM, then for the course's **trained** PCM-lite (`checkpoints/pcm.pt`,
-# 20 epochs on 400 generated scenes of the source dataset; notebook 08 says how it was made and evaluates it). With
-# `FULL = True` (paper sizes, for which no trained model ships) only the untrained maps are drawn.
+# trained on 400 generated scenes of the source dataset with early stopping; notebook 08 says how it was made and
+# evaluates it). With `FULL = True` (paper sizes, for which no trained model ships) only the untrained maps are
+# drawn.
 
 # %%
 def attention_maps(mdl, b):

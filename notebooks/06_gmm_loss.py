@@ -529,7 +529,9 @@ output that is pushed beyond the clip stops receiving a gradient through $\sigma
 # $$
 #
 # Where the paper is silent, the package decides: $\lVert\cdot\rVert^2$ is the squared 2-D distance of the means,
-# averaged over the valid steps **and** the $m$ modes (so it does not grow with $m$ or the batch); the intervened
+# **summed** over the valid steps, like the GMM NLL it is added to (which UniTraj sums over the steps; Eq. 5's
+# $1/T$ mean would make $\lambda\,\mathcal{L}_{do}$ 60 times weaker than $\lambda$ says, `do_reduction="mean"` keeps
+# it), and averaged over the $m$ modes and the samples (so it does not grow with $m$ or the batch); the intervened
 # branch has its own logits when the model provides them. Without a `traj_do` (Wayformer-lite, evaluation) the loss
 # is $\mathcal{L}_{GMM}(Y)$ alone. The cell below shows the package's `pcm_lite.model.losses.intervention_loss`
 # (Eq. 5):
@@ -568,8 +570,10 @@ for lam, log in logs.items():
     check_close(f"Eq. (7) at lambda = {lam}", log["loss"], want, rtol=1e-5)
 check_close("L_do of identical branches is 0", losses.intervention_loss(traj, traj, batch.target_mask), 0.0)
 valid = batch.target_mask[:, None].expand(-1, m, -1)  # (B, m, T)
-want_ldo = ((traj[..., :2] - traj_do[..., :2]) ** 2).sum(-1)[valid].mean()
-check_close("L_do = mean squared distance over valid steps and modes", logs[1.0]["l_do"], want_ldo, rtol=1e-5)
+n_used = int(batch.target_mask.any(-1).sum())  # samples with a valid future step
+want_ldo = ((traj[..., :2] - traj_do[..., :2]) ** 2).sum(-1)[valid].sum() / (n_used * m)
+check_close("L_do = squared distance summed over valid steps, mean over modes and samples", logs[1.0]["l_do"],
+            want_ldo, rtol=1e-5)
 alone, _ = pcm_loss({"traj": traj, "logits": torch.zeros(B, m)}, batch, lambda_do=1.0)
 check_close("without traj_do the loss is GMM(Y) alone", alone, logs[1.0]["gmm"], rtol=1e-5)
 assert float(traj_do.grad.norm()) > 0, "the intervened branch must receive gradients (its GMM loss and L_do)"

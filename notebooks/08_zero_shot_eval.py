@@ -232,8 +232,11 @@ display(Markdown(markdown_table(
 # The `spurious` target is the case the paper's intervention $do(\mathbf{Z}_M^-)$ is designed for. In the
 # source a transverse marking lies on every approach to a stop-controlled junction and nowhere else: a model can
 # learn "marking ahead, so the car stops". In the target the same marking lies on approaches drawn at random,
-# with no link to stopping, so a model that leans on it predicts stops that do not happen. Stop signs, which do
-# cause the stops, are in both.
+# with no link to stopping, so a model that leans on it predicts stops that do not happen. No dataset writes stop
+# signs: in the source the marking is the map's only stop cue (the junction's shape and the cars queuing there are
+# the others), so a model has every reason to read it, and the test can show whether it does. The marking has a map
+# type of its own (`speed_bump`), and `pcm_lite.evaluation.probes.without_marking` removes it from a batch: the same
+# scene without it, the counterfactual that `pcm-lite reproduce`'s spurious-feature table uses.
 #
 # ## 4. The trained models
 #
@@ -249,8 +252,8 @@ for name, variant in (("PCM-lite", "pcm"), ("Wayformer-lite", "wayformer")):
     r = records[name]
     print(f"{name:>15}: {r['data']['samples']} samples ({100 * r['data']['val_fraction']:.0f} % of the scenes "
           f"held out for validation) from {r['data']['train_scenarios']} {r['data']['dataset']} scenarios, "
-          f"seed {r['seed']}, {r['epochs']} epochs (best: epoch "
-          f"{r['best_epoch']}), {r['bytes'] / 1e6:.1f} MB, made {r['made']['date']}")
+          f"seed {r['seed']}, {r.get('epochs_run', r['epochs'])} of at most {r['epochs']} epochs (early "
+          f"stopping; best: epoch {r['best_epoch']}), {r['bytes'] / 1e6:.1f} MB, made {r['made']['date']}")
 
 # %% [markdown]
 # ## 5. The zero-shot tables

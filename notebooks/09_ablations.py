@@ -161,8 +161,9 @@ display(Markdown("| (a) | (b) | variant | overrides | parameters | outputs in tr
 # ## 2. The ablation with trained models
 #
 # The course ships the four rows of Table III as trained lite models (`checkpoints/`, made by `pcm-lite
-# checkpoints make`: the same generated source data, seed and 20 epochs for each, so they differ only in the
-# two switches). Evaluated zero-shot on the target datasets of notebook 08 (each shifts one factor of the
+# checkpoints make`: the same generated source data, seed and recipe for each -- at most 30 epochs, stopped when
+# 4 epochs in a row bring no better validation score -- so they differ only in the two switches). Evaluated
+# zero-shot on the target datasets of notebook 08 (each shifts one factor of the
 # source; `all` shifts them all), this is Table III at laptop scale with **one seed**: a difference of a few
 # per cent is within what another seed would move (the full, 3-seed table is `pcm-lite reproduce`'s).
 

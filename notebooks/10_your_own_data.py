@@ -481,13 +481,24 @@ print(motion_markdown(results[label]["motion"], label))
 for name, res in results.items():
     assert sum(res["motion"][c]["n"] for c in SPEED_CLASSES) == res["n"], f"{name}: every sample in one class"
 
-# %% [markdown]
-# Read the table honestly: with the default parameters the PCM row is a seconds-long classroom run on one
-# synthetic city (20 steps of batch 16 on a model with d = 32), so whether it lands above or below CV says
-# nothing about PCM's zero-shot quality -- its rollouts start from the bicycle-model prior of notebook 02, which
-# alone is close to a physics baseline. It only shows that a checkpoint goes through the same pipeline as the
-# baselines. For a real number train with notebook 07 / `pcm-lite train` (or `FULL=True` here) and pass the
-# checkpoint as `CHECKPOINT`; the paper's cross-dataset tables (Section IV-E) compare exactly such rows.
+# %% tags=["hide-input"]
+fde_model = float(np.mean(res["per_sample"]["minFDE6"]))
+fde_cv = float(np.mean(results["CV"]["per_sample"]["minFDE6"]))
+if checkpoint:
+    what = (f"The PCM row is a trained model ({label}) that has never seen `{data_root.name}`: its minFDE6 is "
+            f"{fde_model:.2f} m against constant velocity's {fde_cv:.2f} m, "
+            f"{'lower' if fde_model < fde_cv else 'higher'} by {abs(fde_model - fde_cv):.2f} m. On a few scenes "
+            "a difference like this can come from one or two recordings: the README's real-data table gives "
+            "intervals from resampling scenes, and says where the shipped model loses.")
+else:
+    what = ("With these parameters the PCM row is a seconds-long classroom run on one synthetic city (a model with "
+            "d = 32, a few optimiser steps), so whether it lands above or below CV says nothing about PCM's "
+            "zero-shot quality: its rollouts start from the bicycle-model prior of notebook 02, which alone is "
+            "close to a physics baseline. It only shows that a checkpoint goes through the same pipeline as the "
+            "baselines.")
+display(Markdown(f"**Reading the table** (from this run). {what} For a model of your own, train with notebook 07 "
+                 "or `pcm-lite train` and pass its checkpoint as `CHECKPOINT`; the paper's cross-dataset tables "
+                 "(Section IV-E) compare exactly such rows."))
 
 # %% [markdown]
 # ## 10. From a few scenes to a full nuScenes or Waymo

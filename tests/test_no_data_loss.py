@@ -353,3 +353,19 @@ def test_preprocess_refuses_a_folder_that_is_not_a_cache_and_deletes_only_shards
     code, out, err = run_main(capsys, "preprocess", tiny_db, "--out", cache, "--no-progress")
     assert code == 0, err
     assert not old.exists() and (cache / "shards" / "notes" / "a.txt").read_bytes() == THESIS
+
+
+def test_papermill_parameters_are_typed_by_their_defaults():
+    """``-p FULL false`` is False (not the true-ish string "false"); a wrong type is one clear error."""
+    from pcm_lite.course.hygiene import parse_value, typed_parameter
+
+    assert typed_parameter("FULL", parse_value("false"), False) is False
+    assert typed_parameter("FULL", parse_value("False"), False) is False
+    assert typed_parameter("FULL", "yes", False) is True
+    assert typed_parameter("SEED", parse_value("3"), 0) == 3
+    assert typed_parameter("LR", parse_value("1"), 0.5) == 1.0
+    assert typed_parameter("NAME", 3, "x") == "3"
+    for name, value, default in (("FULL", "fals", False), ("SEED", "1.5", 0), ("SEED", True, 0),
+                                 ("LR", "fast", 0.5)):
+        with pytest.raises(ValueError, match=name):
+            typed_parameter(name, parse_value(value) if isinstance(value, str) else value, default, "nb")

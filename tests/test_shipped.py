@@ -100,6 +100,23 @@ def test_verify_notices_a_changed_record(tmp_path, capsys):
     assert verify_shipped("pcm", folder)["ok"]
 
 
+def test_verify_refuses_a_record_with_nothing_to_compare(tmp_path):
+    """Empty, NaN or text metrics, or a config that disagrees with the .pt, never verify as OK."""
+    folder = _copy(tmp_path)
+    rec = json.loads((folder / "pcm.json").read_text())
+    good = {"source": rec["metrics"]["source"]}
+    cases = [{}, {"source": {}}, {"source": {k: float("nan") for k in good["source"]}},
+             {"source": {**good["source"], "minFDE6": "3.1"}}]
+    for metrics in cases:
+        (folder / "pcm.json").write_text(json.dumps({**rec, "metrics": metrics}))
+        assert not verify_shipped("pcm", folder)["ok"], metrics
+    changed = json.loads(json.dumps(rec))
+    changed["config"]["model"]["d"] = 2 * changed["config"]["model"]["d"]
+    (folder / "pcm.json").write_text(json.dumps({**changed, "metrics": good}))
+    res = verify_shipped("pcm", folder)
+    assert not res["ok"] and "config" in res["worst"]
+
+
 def test_cli_list_and_errors(tmp_path, capsys):
     assert main(["checkpoints", "list"]) == 0
     assert "PCM-lite" in capsys.readouterr().out

@@ -119,6 +119,47 @@ def parse_value(text: str):
         return text
 
 
+_TRUE, _FALSE = {"true", "yes", "on", "1"}, {"false", "no", "off", "0"}
+
+
+def typed_parameter(name: str, value, default, where: str = "notebook"):
+    """``value`` as the type of the parameter's ``default``, or a ``ValueError`` naming both.
+
+    A bool takes ``True``/``False`` or the strings true/false, yes/no, on/off, 1/0 (any case), so that
+    ``-p FULL false`` is False and not the true-ish string ``"false"``; an int takes an int; a float an int or
+    a float; a str anything (as text); other types their own. What a command line passes as text is parsed
+    first (:func:`parse_value`).
+    """
+    def bad(want: str):
+        return ValueError(f"{where}: parameter {name} must be {want} (its default is {default!r}), "
+                          f"got {value!r}")
+
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in _TRUE or text in _FALSE:
+            return text in _TRUE
+        raise bad("True or False")
+    if isinstance(default, int):
+        if isinstance(value, str):
+            value = parse_value(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise bad("an integer")
+    if isinstance(default, float):
+        if isinstance(value, str):
+            value = parse_value(value)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise bad("a number")
+    if isinstance(default, str):
+        return value if isinstance(value, str) else str(value)
+    if default is not None and not isinstance(value, type(default)):
+        raise bad(f"a {type(default).__name__}")
+    return value
+
+
 
 # ------------------------------------------------------------------------------------------------------------
 # Cell checks

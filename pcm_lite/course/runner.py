@@ -33,7 +33,7 @@ from pcm_lite.course.catalog import (
     manifest_path,
     notebooks_dir,
 )
-from pcm_lite.course.hygiene import parameters_of
+from pcm_lite.course.hygiene import parameters_of, typed_parameter
 from pcm_lite.course.notebook_io import cell_error, load, tags_of
 from pcm_lite.utils import atomic_write_text
 
@@ -116,6 +116,7 @@ def run_notebook(
     unknown = sorted(set(overrides) - set(defaults))
     if unknown:
         raise ValueError(f"{src.name}: unknown parameter(s) {unknown}; it declares {sorted(defaults)}")
+    overrides = {k: typed_parameter(k, v, defaults[k], src.name) for k, v in overrides.items()}
     t0 = time.perf_counter()
     ok, error = True, ""
     try:

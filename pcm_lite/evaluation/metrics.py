@@ -232,7 +232,7 @@ def compute_metrics(
     min_fde, best = fde.min(dim=-1)  # (B,)
     p = torch.softmax(logits.float(), dim=-1).gather(-1, best[:, None]).squeeze(-1)  # (B,)
     brier = min_fde + (1 - p) ** 2
-    miss = (min_fde > miss_threshold).float()
+    miss = (~(min_fde <= miss_threshold)).float()  # a non-finite prediction is a miss, never a hit
 
     empty = n_valid == 0
     nan = torch.full_like(min_ade, math.nan)

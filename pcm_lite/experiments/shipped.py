@@ -143,13 +143,28 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
     ``max_rel_diff``) within :data:`DIFFERENCE_RTOL` (relative).
     """
     model, cfg, record = load_shipped(variant, folder)
-    tests = tests or record_test_sets([t for t in record["metrics"]])
-    now = evaluate_cities(model, cfg, {t: tests[t] for t in record["metrics"] if t in tests})
-    worst, worst_rel, where, ok = 0.0, 0.0, "", set(now) == set(record["metrics"])
-    for t, rec in record["metrics"].items():
+    metrics = record.get("metrics")
+    if not isinstance(metrics, dict) or not metrics or not all(isinstance(m, dict) for m in metrics.values()):
+        return {"max_abs_diff": math.nan, "max_rel_diff": math.nan, "ok": False, "metrics": {},
+                "worst": "its record holds no metrics to compare"}
+    if record.get("config") != cfg.to_dict():
+        return {"max_abs_diff": math.nan, "max_rel_diff": math.nan, "ok": False, "metrics": {},
+                "worst": "its record's config differs from the checkpoint's"}
+    tests = tests or record_test_sets([t for t in metrics])
+    now = evaluate_cities(model, cfg, {t: tests[t] for t in metrics if t in tests})
+    worst, worst_rel, where, ok = 0.0, 0.0, "", set(now) == set(metrics)
+    compared = 0
+    for t, rec in metrics.items():
         for k, v in rec.items():
-            if t not in now or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if k == "n" or t not in now:
                 continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (
+                    not math.isfinite(v) and math.isfinite(float(now[t].get(k, math.nan)))):
+                ok, where = False, f"{t}/{k} is {v!r} in the record"
+                continue
+            if not math.isfinite(v):  # NaN in both: a metric this set cannot measure (no lane, ...)
+                continue
+            compared += 1
             diff = abs(float(now[t][k]) - float(v))
             if k in DIFFERENCE_METRICS:
                 rel = diff / max(abs(float(v)), 1e-12)
@@ -159,6 +174,8 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
                 ok &= diff <= TOLERANCE
                 if diff >= worst:
                     worst, where = diff, f"{t}/{k}"
+    if not compared:
+        ok, where = False, "no metric of the record could be compared"
     return {"max_abs_diff": worst, "max_rel_diff": worst_rel, "worst": where, "ok": bool(ok), "metrics": now}
 
 
@@ -204,14 +221,14 @@ def make_shipped(folder: str | Path | None = None, variants: Sequence[str] = tup
         t0 = time.perf_counter()
         if reused is None and _finished(run_dir):  # an earlier make trained it to the end: take it
             history = json.loads((run_dir / "history.json").read_text())
-            res = {"best_metrics": min(history, key=lambda h: h.get("val_brier_minFDE", math.inf))}
+            res = {"best_metrics": min(history, key=lambda h: h.get("val_brier_minFDE") or math.inf)}
         elif reused is None:
             res = train(cfg, [train_folder], out_dir=run_dir, model_name=variant,
                         resume=run_dir / "last.pt" if (run_dir / "last.pt").is_file() else None,
                         threads=threads, progress=progress)
         else:
             history = json.loads((run_dir / "history.json").read_text())
-            best = min(history, key=lambda h: h.get("val_brier_minFDE", math.inf))
+            best = min(history, key=lambda h: h.get("val_brier_minFDE") or math.inf)
             res = {"best_metrics": best}
         wall = time.perf_counter() - t0
         _, _, ck = load_checkpoint(run_dir / "best.pt")

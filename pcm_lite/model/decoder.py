@@ -19,9 +19,10 @@ Decisions where the paper is silent (quoted in notebook 05):
   per-mode embedding e_j is added so that two modes with similar rollouts still get distinct queries.
   The rollout is *not* detached: the ODE learns from the losses through the queries (and the residual).
 * **Residual on the rollout** (``cfg.ode_residual``, default True): mu is the rollout S_j corrected by the
-  head (how: the next bullet), the correction's weights start at zero, so an untrained decoder predicts
-  exactly the physics rollout and training learns corrections. With ``ode_residual=False`` (the paper's literal "final linear projection
-  to produce Y") the head predicts ``mu = 20 m * out`` directly and the rollout only shapes the queries.
+  head (how: the next bullet); the correction's weights start at zero, so an untrained decoder predicts
+  exactly the physics rollout and training learns corrections. With ``ode_residual=False`` (the paper's
+  literal "final linear projection to produce Y") the head predicts ``mu = 20 m * out`` directly and the
+  rollout only shapes the queries.
 * **Drivable modes** (``cfg.residual_basis``, default ``"control"``, :class:`ControlResidualHead`): a
   deviation from the paper. Its "final linear projection to produce Y" adds the head's output to the
   positions; here the head's output corrects each rollout's *heading and speed*, and the positions are
@@ -35,9 +36,9 @@ Decisions where the paper is silent (quoted in notebook 05):
   = 8 control points per channel, 0 with zero slope at t_H, weights zero at init: an untrained decoder
   predicts exactly the rollout). ``"frenet"``: along- and across-track offsets in the rollout's frame, the
   across-track one bounded to +-3.5 m. ``"bspline"``: the head before this one, the same spline as a
-  map-frame offset of the positions, ``mu = rollout + 20 m * Phi c`` (:class:`SplineResidualHead`); ``"per_step"``:
-  60 free offsets (the oldest head, which let the best modes zig-zag; checkpoints made before the spline
-  load with it). ``log sigma`` and ``rho`` stay per step: they do not move the path. Direct heads
+  map-frame offset of the positions, ``mu = rollout + 20 m * Phi c`` (:class:`SplineResidualHead`);
+  ``"per_step"``: 60 free offsets (the oldest head, which let the best modes zig-zag; checkpoints made
+  before the spline load with it). ``log sigma`` and ``rho`` stay per step: they do not move the path. Direct heads
   (Wayformer-lite, ``pcm_no_ode``, ``pcm_direct``) are per step either way, their mu rows zero at init (a
   standing car; with nn.Linear's random init each step got its own ~12 m offset and the best modes
   zig-zagged).

@@ -573,9 +573,20 @@ def _print_epoch(rec: dict) -> None:
     print(f"epoch {rec['epoch']}: {txt}  ({rec['train_samples_per_s']:.0f} samples/s)", flush=True)
 
 
+def _json_safe(obj):
+    """``obj`` with every non-finite float replaced by None, so that the file is valid JSON (no bare NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
 def _write_logs(out_dir: Path, history: list[dict], step_log: list[dict]) -> None:
     """``history.json`` and ``train_log.csv``, each written atomically."""
-    atomic_write_text(out_dir / "history.json", json.dumps(history, indent=1))
+    atomic_write_text(out_dir / "history.json", json.dumps(_json_safe(history), indent=1, allow_nan=False))
     if step_log:
         cols = list(dict.fromkeys(k for row in step_log for k in row))
         buf = io.StringIO()
