@@ -38,10 +38,10 @@ Decisions where the paper is silent (quoted in notebook 05):
   across-track one bounded to +-3.5 m. ``"bspline"``: the head before this one, the same spline as a
   map-frame offset of the positions, ``mu = rollout + 20 m * Phi c`` (:class:`SplineResidualHead`);
   ``"per_step"``: 60 free offsets (the oldest head, which let the best modes zig-zag; checkpoints made
-  before the spline load with it). ``log sigma`` and ``rho`` stay per step: they do not move the path. Direct heads
-  (Wayformer-lite, ``pcm_no_ode``, ``pcm_direct``) are per step either way, their mu rows zero at init (a
-  standing car; with nn.Linear's random init each step got its own ~12 m offset and the best modes
-  zig-zagged).
+  before the spline load with it). ``log sigma`` and ``rho`` stay per step: they do not move the path.
+  Direct heads (Wayformer-lite, ``pcm_no_ode``, ``pcm_direct``) are per step either way, their mu rows zero
+  at init (a standing car; with nn.Linear's random init each step got its own ~12 m offset and the best
+  modes zig-zagged).
 * **Output channels.** ``log sigma`` is the raw head output (the loss clips it to [-1.609, 5], as UniTraj
   does); ``rho = 0.5 tanh(.)`` so that it is always a valid correlation in [-0.5, 0.5], UniTraj's range.
 * **Context.** C is layer-normed once at the end of the encoder; K and V are linear maps of C (Eq. 3)
