@@ -19,6 +19,7 @@ dependencies:
   - ipykernel>=6
   - papermill>=2.4
   - jupytext>=1.16
+  - filelock>=3.9
   - pytest>=7
   - nbval>=0.10
   - nbclient>=0.7

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import errno
 import json
+import math
 import os
 import socket
 import subprocess
@@ -279,6 +280,16 @@ CRASHER = textwrap.dedent("""
 CRASH_POINTS = [("replace", 1), ("replace", 2), ("replace", 4), ("replace", 6), ("fsync", 4)]
 
 
+def _finite_or_none(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
 def check_consistent(out: Path) -> dict:
     """The run folder's files are readable and agree; returns last.pt's content."""
     last = read_checkpoint(out / "last.pt", resumable=True)
@@ -286,7 +297,7 @@ def check_consistent(out: Path) -> dict:
     history = json.loads((out / "history.json").read_text())
     with open(out / "train_log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert history == json.loads(json.dumps(last["metrics"]))
+    assert history == _finite_or_none(last["metrics"])  # history.json writes a NaN as null (valid JSON)
     assert len(rows) == len(last["step_log"]) == last["global_step"]
     assert [int(r["step"]) for r in rows] == list(range(1, last["global_step"] + 1))
     assert best["epoch"] == best_epoch(last["metrics"])

@@ -12,6 +12,11 @@ Decisions (the format leaves them open):
 
 * Values at invalid steps are garbage in real files; non-finite ones there are set to 0 (so masked arithmetic
   cannot turn into NaN). A non-finite value at a *valid* step raises :class:`ScenarioFormatError`.
+* So does a physically implausible one (the bounds of :class:`pcm_lite.data.limits.ReadLimits`: a position
+  far from the scene's reference, an absurd speed, a length or width outside (0, 30] m), with ``reason``
+  ``implausible_value``: a finite 1e30 would otherwise pass every NaN check and only surface in training as a
+  non-finite loss. The scene's reference is the median of the tracks' first valid positions (robust to a few
+  bad tracks); a map feature with a point beyond ``max_position_offset`` of it is skipped and counted.
 * Polygons (crosswalks, driveways, speed bumps, nuScenes sidewalks) are closed into a polyline
   (first point repeated at the end) with ``is_polygon=True``. Lanes that carry both a centre ``polyline`` and
   a ``polygon`` (nuScenes) keep the centre line.
@@ -23,7 +28,8 @@ Decisions (the format leaves them open):
   (``tracks/12/state/position``), whatever went wrong: a wrong type anywhere (an int ``ts``, a string
   ``current_time_index``, a list where a dict belongs) never escapes as a bare ``TypeError``. A scenario with
   more agents or map features than :class:`pcm_lite.data.limits.ReadLimits` allows is refused with
-  ``reason`` ``too_many_agents`` / ``too_many_map_features``.
+  ``reason`` ``too_many_agents`` / ``too_many_map_features``. Running out of memory is no property of the
+  file: it raises ``reason`` ``out_of_memory``, which a dataset never caches.
 """
 
 from __future__ import annotations
@@ -186,8 +192,35 @@ def _finite_at_valid(a: np.ndarray, valid: np.ndarray, ctx: _Ctx, key_path: str)
     return a
 
 
-def _track(tid: str, raw: object, ctx: _Ctx, dataset: str, sdc_id: str | None) -> Track:
-    """One ``tracks[tid]`` entry -> :class:`Track`."""
+def _implausible(ctx: _Ctx, key_path: str, bad: np.ndarray, values: np.ndarray, what: str,
+                 bound: str) -> ScenarioFormatError:
+    """The ``implausible_value`` error at the first valid step where ``bad`` holds."""
+    step = int(np.argmax(bad))
+    return ctx.error(key_path, f"{what} {float(values[step]):.4g} at valid step {step} is implausible "
+                               f"({bound})", reason="implausible_value")
+
+
+def _check_motion(arrays: dict, valid: np.ndarray, ctx: _Ctx, where: str, size_key: str,
+                  limits: ReadLimits) -> None:
+    """Refuse a speed over ``limits.max_speed`` or a length / width outside (0, ``limits.max_size``] at a
+    valid step (``implausible_value``); values at invalid steps are garbage and stay unchecked."""
+    speed = np.where(valid, np.hypot(arrays["velocity"][:, 0], arrays["velocity"][:, 1]), 0.0)  # (T,)
+    bad = speed > limits.max_speed
+    if bad.any():
+        raise _implausible(ctx, f"{where}/state/velocity", bad, speed, "speed (m/s)",
+                           f"ReadLimits.max_speed = {limits.max_speed:g} m/s")
+    for key in ("length", "width"):
+        a = arrays[key]
+        bad = valid & ~((a > 0) & (a <= limits.max_size))
+        if bad.any():
+            path = f"{where}/state/{key if size_key != 'size' else 'size'}"
+            raise _implausible(ctx, path, bad, a, f"{key} (m)",
+                               f"expected in (0, {limits.max_size:g}] m, ReadLimits.max_size")
+
+
+def _track(tid: str, raw: object, ctx: _Ctx, dataset: str, sdc_id: str | None,
+           limits: ReadLimits = DEFAULT_LIMITS) -> Track:
+    """One ``tracks[tid]`` entry -> :class:`Track` (finite and plausible at its valid steps)."""
     where = f"tracks/{tid}"
     if not isinstance(raw, dict):
         raise ctx.error(where, f"expected a dict, got {type(raw).__name__}")
@@ -204,16 +237,19 @@ def _track(tid: str, raw: object, ctx: _Ctx, dataset: str, sdc_id: str | None) -
         "heading": _per_step(state["heading"], ctx, f"{where}/state/heading"),
         "velocity": _per_step(state["velocity"], ctx, f"{where}/state/velocity", columns=2),
     }
+    size_key = "length"
     if "length" in state and "width" in state:
         arrays["length"] = _per_step(state["length"], ctx, f"{where}/state/length")
         arrays["width"] = _per_step(state["width"], ctx, f"{where}/state/width")
     elif "size" in state:  # 2023-03 MetaDrive files and legacy: one (T, 3) array [length, width, height]
+        size_key = "size"
         size = _per_step(state["size"], ctx, f"{where}/state/size", columns=2)
         arrays["length"], arrays["width"] = size[:, 0], size[:, 1]
     else:
         raise ctx.error(f"{where}/state/length", "missing key (neither length/width nor size)")
     for key, a in arrays.items():
         arrays[key] = _finite_at_valid(a, valid, ctx, f"{where}/state/{key}")
+    _check_motion(arrays, valid, ctx, where, size_key, limits)
 
     length, width = arrays["length"], arrays["width"]
     if dataset == "nuscenes" and tid == sdc_id and valid.any():
@@ -286,6 +322,50 @@ def _map_feature(fid: str, raw: object, ctx: _Ctx) -> MapFeature | None:
         exit_lanes=_ids(raw.get("exit_lanes", raw.get("exit")), ctx, f"{where}/exit_lanes"),
         half_width=_half_width(raw.get("width"), ctx),
     )
+
+
+def scene_reference(tracks: dict[str, Track]) -> np.ndarray | None:
+    """The scene's reference point (2,): the median of the tracks' first valid positions (None: no valid
+    step). A median, so that a few bad tracks cannot move it away from the scene."""
+    first = [tr.position[int(np.argmax(tr.valid))] for tr in tracks.values() if tr.valid.any()]
+    return np.median(np.asarray(first, dtype=np.float64), axis=0) if first else None
+
+
+def _check_positions(tracks: dict[str, Track], ref: np.ndarray, ctx: _Ctx, limits: ReadLimits) -> None:
+    """Refuse a valid position beyond ``limits.max_position_offset`` of ``ref`` (``implausible_value``)."""
+    for tid, tr in tracks.items():
+        off = np.where(tr.valid, np.abs(tr.position - ref).max(axis=1), 0.0)  # (T,)
+        bad = off > limits.max_position_offset
+        if bad.any():
+            raise _implausible(ctx, f"tracks/{tid}/state/position", bad, off,
+                               "distance (m) from the scene's reference (the median of the tracks' first "
+                               "valid positions)", f"ReadLimits.max_position_offset = "
+                                                   f"{limits.max_position_offset:g} m")
+
+
+def _plausible_scene(tracks: dict[str, Track], features: dict[str, MapFeature], ctx: _Ctx,
+                     limits: ReadLimits) -> dict[str, MapFeature]:
+    """Check the tracks' positions against the scene's reference and drop (and count) every map feature with
+    a point beyond ``limits.max_position_offset`` of it; return the map features kept."""
+    ref = scene_reference(tracks)
+    key = "tracks"
+    if ref is None and features:  # no valid track: the map's own median
+        key = "map_features"
+        ref = np.median(np.concatenate([f.points[:1] for f in features.values()]), axis=0)
+    if ref is None:
+        return features
+    if np.abs(ref).max() > limits.max_coordinate:
+        raise ctx.error(key, f"the scene lies {np.abs(ref).max():.4g} m from the origin: implausible "
+                             f"(ReadLimits.max_coordinate = {limits.max_coordinate:g} m)",
+                        reason="implausible_value")
+    _check_positions(tracks, ref, ctx, limits)
+    kept = {}
+    for fid, f in features.items():
+        if np.abs(f.points - ref).max() > limits.max_position_offset:
+            ctx.counts["skipped map feature: farther than ReadLimits.max_position_offset from the scene"] += 1
+        else:
+            kept[fid] = f
+    return kept
 
 
 def _adapt_legacy(raw: dict) -> dict:
@@ -399,6 +479,8 @@ def canonicalize(raw: dict, source: str = "", *, limits: ReadLimits | None = Non
         return _canonicalize(raw, source, ctx, limits or DEFAULT_LIMITS)
     except ScenarioFormatError:
         raise
+    except MemoryError:  # not the file's fault: a dataset counts it for this run only, never caches it
+        raise ctx.error(ctx.where, "out of memory while canonicalising", reason="out_of_memory") from None
     except Exception as exc:  # one bad file: whatever broke, name the file and the key path reached
         text = str(exc)
         text = text if len(text) <= 200 else text[:197] + "..."
@@ -447,7 +529,7 @@ def _canonicalize(raw: dict, source: str, ctx: _Ctx, limits: ReadLimits) -> Scen
         ctx.where = f"tracks/{tid}"
         if tid in tracks:
             raise ctx.error(f"tracks/{tid}", "duplicate track id (int and str keys collide)")
-        tracks[tid] = _track(tid, tr, ctx, dataset, sdc_id)
+        tracks[tid] = _track(tid, tr, ctx, dataset, sdc_id, limits)
     if sdc_id is not None and sdc_id not in tracks:
         raise ctx.error("metadata/sdc_id", f"{sdc_id!r} is not a track")
 
@@ -457,6 +539,8 @@ def _canonicalize(raw: dict, source: str, ctx: _Ctx, limits: ReadLimits) -> Scen
         mf = _map_feature(str(key), feat, ctx)
         if mf is not None:
             map_features[mf.id] = mf
+    ctx.where = "tracks"
+    map_features = _plausible_scene(tracks, map_features, ctx, limits)
 
     ctx.where = "metadata/current_time_index"
     cti = md.get("current_time_index")

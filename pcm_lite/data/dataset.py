@@ -19,7 +19,9 @@
   reason of :data:`pcm_lite.data.features.SKIP_REASONS` in :attr:`ScenarioDataset.skipped`, and
   :attr:`ScenarioDataset.skipped_files` names each skipped file with the key path and the problem.
   :meth:`report` says it all (the same from a warm cache), printed once when the dataset is built, and the
-  skipped files are also logged as a warning even when ``verbose=False``.
+  skipped files are also logged as a warning even when ``verbose=False``. Running out of memory while
+  reading a file (``out_of_memory``, :data:`TRANSIENT_REASONS`) says nothing about the file: it is counted for
+  this run, but a shard holding such a skip is never cached, so the next run reads that file again.
 * :func:`collate` stacks samples into a :class:`pcm_lite.data.batch.Batch`; :func:`make_loader` wraps a
   ``DataLoader`` (seeded shuffling, workers, a ``DistributedSampler`` under ``torchrun``).
 """
@@ -50,30 +52,43 @@ from pcm_lite.data import features
 from pcm_lite.data.batch import F_A, F_M, Batch
 from pcm_lite.data.canonical import ScenarioFormatError, canonicalize
 from pcm_lite.data.limits import DEFAULT_LIMITS, ReadLimits
-from pcm_lite.data.scenarionet import read_dataset_summary, read_scenario, resolve_databases, scenario_path
+from pcm_lite.data.scenarionet import (
+    entry_problem,
+    read_dataset_summary,
+    read_scenario,
+    resolve_databases,
+    scenario_path,
+)
 from pcm_lite.data.testing import random_batch
 from pcm_lite.utils import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
 #: Bump when the meaning of the features or of the cache's contents changes, so that old caches are rebuilt.
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 #: Why a whole scenario file gave no sample (keys of :attr:`ScenarioDataset.skipped`, one count per file).
 FILE_SKIP_REASONS: dict[str, str] = {
     "missing_file": "listed in the database's summary but not on disk",
-    "refused_file": "not a regular file (a named pipe, a device), a symbolic link leading out of the "
-                    "database folder, a name pointing outside it, or over ReadLimits.max_file_bytes",
+    "refused_file": "not a regular file (a named pipe, a device), a path that resolves outside the database "
+                    "folder (a symbolic link, a sub-folder that is one, a summary name or mapping value with "
+                    "'..'), or over ReadLimits.max_file_bytes",
     "unreadable_scenario": "not a valid ScenarioNet pickle or scenario: truncated, corrupt, a refused "
                            "global, over the reader's budgets, or a field of the wrong type or shape",
     "too_many_agents": "more tracks than ReadLimits.max_agents",
     "too_many_map_features": "more map features than ReadLimits.max_map_features",
+    "implausible_value": "a track holds a physically implausible value at a valid step: a position far from "
+                         "the scene (ReadLimits.max_position_offset), a speed over ReadLimits.max_speed or a "
+                         "length or width outside (0, ReadLimits.max_size]",
+    "out_of_memory": "the machine ran out of memory while reading the file (counted for this run only, never "
+                     "cached: the next run reads the file again)",
     "featurise_error": "the scenario read fine but cutting samples out of it failed",
     "duplicate_scenario_id": "a scenario id already read from another file (the later file is skipped)",
 }
+#: Skip reasons that are no property of the file (a shard holding one is never cached).
+TRANSIENT_REASONS: frozenset[str] = frozenset({"out_of_memory"})
 _SHOWN_FILES = 10  # skipped files the report names one by one
-#: what bad data can raise (a failed assertion is a bug, not data: it is raised)
-_DATA_ERRORS = (OSError, ValueError, TypeError, IndexError, KeyError, ArithmeticError, MemoryError,
-                RecursionError)
+#: what bad data can raise (a failed assertion is a bug, not data: it is raised); MemoryError is transient
+_DATA_ERRORS = (OSError, ValueError, TypeError, IndexError, KeyError, ArithmeticError, RecursionError)
 
 
 class CacheWriteWarning(UserWarning):
@@ -108,7 +123,7 @@ def _folder_listing(folder: Path, limits: ReadLimits) -> tuple[list[tuple], dict
     out = []
     for name in files:
         p = scenario_path(folder, mapping, name)
-        if not isinstance(name, str) or os.path.basename(name) != name:  # refused when read, never looked up
+        if entry_problem(mapping, name):  # a name or mapping value leading out: refused when read, no stat
             out.append((name, p, 0, 0))
             continue
         try:
@@ -162,13 +177,24 @@ def _read_one(folder: Path, mapping: dict, name, p: Path, cfg: FeatureConfig, li
         return _skip(p, e.reason if e.reason in FILE_SKIP_REASONS else "unreadable_scenario", str(e), e.key)
     except FileNotFoundError as e:
         return _skip(p, "missing_file", f"{p}: {e.strerror or e}")
+    except MemoryError:
+        return _skip(p, "out_of_memory", f"{p}: out of memory while reading it (not cached: read again next "
+                                         "time)")
     except _DATA_ERRORS as e:  # OSError (permissions, I/O), ...: still only this file
         return _skip(p, "unreadable_scenario", f"{p}: {type(e).__name__}: {e}")
     try:
         got, sk = features.featurize_scenario(scenario, cfg)
+    except MemoryError:
+        return _skip(p, "out_of_memory", f"{p}: out of memory while featurising it (not cached: read again "
+                                         "next time)")
     except _DATA_ERRORS as e:
         return _skip(p, "featurise_error", f"{p}: featurising failed: {type(e).__name__}: {e}")
     return scenario, got, sk
+
+
+def transient_skips(shard: dict) -> list[dict]:
+    """The skips of a built shard that must not be cached (:data:`TRANSIENT_REASONS`)."""
+    return [d for d in shard["skipped_files"] if d["reason"] in TRANSIENT_REASONS]
 
 
 def _build_shard(files, mapping, folder: Path, cfg: FeatureConfig, limits: ReadLimits, bar=None) -> dict:
@@ -316,7 +342,11 @@ class ScenarioDataset(Dataset):
                 for k in todo:
                     folder, mapping, chunk, ident, path = slots[k]
                     slots[k] = _build_shard(chunk, mapping, folder, self.cfg, self.limits, bar)
-                    if cache and path is not None:
+                    transient = transient_skips(slots[k])
+                    if cache and path is not None and transient:  # counted now, read again next time
+                        log.warning("%s: not cached: %d file(s) ran out of memory, e.g. %s", path,
+                                    len(transient), transient[0]["file"])
+                    elif cache and path is not None:
                         cache = self._try_save(path, slots[k], ident)
                     self.shards_built += 1
         starts, n, seen = [], 0, {}

@@ -225,6 +225,16 @@ def resample_polylines(
     return out, np.asarray(keep)[owner], valid
 
 
+def _map_reference(pts: np.ndarray) -> np.ndarray:
+    """The median (per axis) of the finite points of ``pts`` (K, L, 2); (0, 0) without any.
+
+    Robust: one feature 10^12 m away (a corrupt point) leaves it in the scene, where a mean of all points
+    would move there and leave float32 only a few distinct values for every nearby map point."""
+    flat = pts.reshape(-1, 2)
+    flat = flat[np.isfinite(flat).all(axis=1)]
+    return np.median(flat, axis=0) if len(flat) else np.zeros(2)
+
+
 def _directions(pts: np.ndarray) -> np.ndarray:
     """Unit vectors to the next point (K, L, 2); the last point repeats the previous one; 0 for no length."""
     d = np.diff(pts, axis=1)  # (K, L-1, 2)
@@ -260,7 +270,9 @@ class PreparedScenario:
     type_onehot: np.ndarray  #: (N, 4) over :data:`pcm_lite.data.scenario.AGENT_TYPES`
     is_ego: np.ndarray  #: (N,) float
     pad_left: int
-    map_ref: np.ndarray  #: (2,) world point the map arrays are relative to (float32 stays precise)
+    #: (2,) world point the map arrays are relative to, so that float32 stays precise: the median of the map's
+    #: points (a mean would follow one far feature away from the scene and round every nearby point)
+    map_ref: np.ndarray
     map_pts: np.ndarray  #: (K, L, 2) float32 resampled polyline pieces, relative to ``map_ref``
     map_dir: np.ndarray  #: (K, L, 2) float32 unit directions
     map_valid: np.ndarray  #: (K, L) bool
@@ -318,7 +330,7 @@ def prepare_scenario(scenario: Scenario, cfg: FeatureConfig) -> PreparedScenario
     mtype = ftype[owner] if len(owner) else np.zeros(0, dtype=np.int64)  # (K,)
     monehot = np.eye(len(MAP_TYPES), dtype=np.float32)[mtype]  # (K, len(MAP_TYPES))
     fhw = np.array([f.half_width for f in feats], dtype=np.float32)  # (F,)
-    ref = pts.reshape(-1, 2).mean(axis=0) if len(pts) else np.zeros(2)  # (2,) keeps float32 precise
+    ref = _map_reference(pts)  # (2,) keeps float32 precise near the scene
     local = (pts - ref).astype(np.float32)  # (K, L, 2)
     center = local.mean(axis=1, dtype=np.float64) if len(pts) else np.zeros((0, 2))  # (K, 2)
     halfspan = (np.linalg.norm(local - center[:, None], axis=-1).max(axis=1) + 1e-3 if len(pts)

@@ -5,6 +5,18 @@ with the file's size on disk (an honest file builds about as much as it holds); 
 absolute (featurising costs grow with the square of the agent count). A file over a limit is refused with a
 :class:`pcm_lite.data.canonical.ScenarioFormatError` naming it, and counted where a dataset is built.
 
+**Plausible values.** A finite but absurd number (a position of 1e30 m, a speed of 1e30 m/s) passes every
+NaN check and surfaces much later as a "non-finite loss". So the reader also bounds what a track may hold at
+its *valid* steps (garbage at invalid steps is masked everywhere and left alone): a position within
+``max_position_offset`` (100 km) of the scene's reference (the median of the tracks' first valid positions;
+real scenes span a few km, the real data seen so far stays within 2 km of it), that reference within
+``max_coordinate`` (10^8 m, beyond any map projection's coordinates) of the origin, a speed (the norm of the
+recorded velocity) up to ``max_speed`` (100 m/s = 360 km/h, above any road vehicle; real Waymo tracks reach
+67 m/s), and a length and width in (0, ``max_size``] (30 m: a long articulated truck is under 26 m; real
+tracks range 0.3-13 m). A track outside them makes its file a counted skip (``implausible_value``); a map
+feature with a point farther than ``max_position_offset`` from the reference is dropped and counted. Heights
+are not read (no feature uses them), so they are not checked.
+
 ``ReadLimits()`` is generous for every real database seen so far (Waymo scenes hold up to a few hundred
 agents and under 2,000 map features, real files build under 10x their size); pass your own to
 :class:`pcm_lite.data.dataset.ScenarioDataset` (``limits=``) or to the readers of
@@ -34,6 +46,11 @@ class ReadLimits:
     max_agents: int = 2000  #: tracks per scenario; more is refused and counted (``too_many_agents``)
     max_map_features: int = 20000  #: map features per scenario (``too_many_map_features``)
     max_steps: int = 100_000  #: scenario length T in steps (10,000 s at 10 Hz)
+    #: metres a valid track position (or a map point) may lie from the scene's reference
+    max_position_offset: float = 1e5
+    max_coordinate: float = 1e8  #: metres the scene's reference may lie from the origin
+    max_speed: float = 100.0  #: m/s, the norm of a track's recorded velocity at a valid step
+    max_size: float = 30.0  #: metres; a track's length and width at a valid step lie in (0, max_size]
 
     def elements_for(self, file_bytes: int) -> int:
         """The unfolded element budget of a file of ``file_bytes`` bytes."""

@@ -10,8 +10,11 @@ in-memory dataset counts them, duplicates of a scenario id included (the first f
 
 Every file the run writes is a pure function of the data, the config and the limits (no time stamps, no
 worker count): a run killed at any point and run again gives the same index and shards, byte for byte, as an
-uninterrupted one. One run at a time per cache folder (a lock file; one left by a dead process is taken
-over).
+uninterrupted one. One run at a time per cache folder: an OS file lock (:mod:`filelock`, ``flock`` on the
+lock file), which the kernel releases when its holder dies however it dies, so there is no stale lock to take
+over and no race in taking one over. A shard in which a file ran out of memory is not written (the run stops
+with a :class:`pcm_lite.data.shards.CacheError` naming the file; running again reads it again): a transient
+failure is never cached as a skip.
 
 The cache folder must be new, empty, a cache (``index.json``) or a folder an earlier ``preprocess`` made (its
 marker, :mod:`pcm_lite.outputs`); any other folder is refused unless ``force``. A run deletes only what a
@@ -34,9 +37,16 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from filelock import FileLock, Timeout
 
 from pcm_lite.config import FeatureConfig
-from pcm_lite.data.dataset import _build_shard, _drop_duplicates, _folder_listing, _shard_identity
+from pcm_lite.data.dataset import (
+    _build_shard,
+    _drop_duplicates,
+    _folder_listing,
+    _shard_identity,
+    transient_skips,
+)
 from pcm_lite.data.limits import DEFAULT_LIMITS, ReadLimits
 from pcm_lite.data.scenarionet import resolve_databases
 from pcm_lite.data.shards import (
@@ -44,6 +54,7 @@ from pcm_lite.data.shards import (
     INDEX_DTYPE,
     CacheError,
     check_shard,
+    inside,
     is_cache,
     motion_category,
     write_shard,
@@ -92,6 +103,11 @@ def _build_task(task: tuple) -> dict:
     """Worker: featurise one shard's files and write the shard; return its name, sample and file counts."""
     entry, shards_dir, cfg, limits = task
     shard = _build_shard(entry["files"], entry["mapping"], entry["folder"], cfg, limits)
+    transient = transient_skips(shard)
+    if transient:  # never cache a skip that says nothing about the file
+        raise CacheError(f"{transient[0]['message']}: shard {entry['name']} was not written",
+                         "free memory (fewer --workers) and run pcm-lite preprocess again: finished shards "
+                         "are kept, the others rebuilt")
     metas = shard["meta"]
     first: dict[tuple, dict] = {}
     for m in metas:
@@ -117,33 +133,19 @@ def _build_task(task: tuple) -> dict:
 
 @contextlib.contextmanager
 def _locked(out: Path):
-    """Hold ``out/LOCK_FILE`` (``pid``); take over one left by a dead process on this machine."""
-    path = out / LOCK_FILE
-    for _ in range(3):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                pid = int(path.read_text().split()[0])
-                os.kill(pid, 0)
-            except (ValueError, IndexError, ProcessLookupError, FileNotFoundError):
-                with contextlib.suppress(FileNotFoundError):
-                    path.unlink()  # its holder is gone (kill -9, a crash)
-                continue
-            except PermissionError:
-                pass  # alive, someone else's
-            raise CacheLockedError(f"{out}: another pcm-lite preprocess (pid {pid}) is writing this cache") \
-                from None
-        os.write(fd, f"{os.getpid()}\n".encode())
-        os.close(fd)
-        break
-    else:
-        raise CacheLockedError(f"{path}: cannot take the lock")
+    """Hold an exclusive OS lock on ``out/LOCK_FILE`` (:class:`filelock.FileLock`) for the run, or raise
+    :class:`CacheLockedError` at once if another process holds it. The kernel drops the lock when its holder
+    exits, crashes or is killed, so a dead run never blocks the next one; the (empty) lock file stays."""
+    lock = FileLock(out / LOCK_FILE, timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise CacheLockedError(f"{out}: another pcm-lite preprocess is writing this cache (it holds the lock "
+                               f"{out / LOCK_FILE})") from None
     try:
         yield
     finally:
-        with contextlib.suppress(OSError):
-            path.unlink()
+        lock.release()
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -185,6 +187,7 @@ def preprocess(folders, out: str | os.PathLike, cfg: FeatureConfig | None = None
                  ignore=lambda name: name == LOCK_FILE)  # a new, empty or cache folder (or force)
     shards_dir = out / "shards"
     shards_dir.mkdir(exist_ok=True)
+    inside(out, shards_dir, str(out), "shards")  # a shards/ link leading out is refused, never written into
     with _locked(out):
         for p in shards_dir.glob(".*.tmp"):  # left by a killed run (write_shard's temp folders)
             if p.is_dir() and not p.is_symlink():
@@ -193,8 +196,9 @@ def preprocess(folders, out: str | os.PathLike, cfg: FeatureConfig | None = None
         todo = []
         for e in entries:
             path = shards_dir / e["name"]
-            try:
-                ok = path.is_dir() and check_shard(path, cfg)["identity"] == e["identity"]
+            try:  # a shard folder that is a link (leading anywhere) is rebuilt, never trusted
+                ok = path.is_dir() and not path.is_symlink() \
+                    and check_shard(path, cfg)["identity"] == e["identity"]
             except CacheError:
                 ok = False
             if not ok:

@@ -579,7 +579,10 @@ class SafeUnpickler:
             raise ScenarioFormatError(
                 f"{src}: truncated or corrupt pickle ({n} bytes): ends or breaks at byte {pos} "
                 f"({_OPNAME.get(op, '?')}): {type(exc).__name__}: {exc}", file=src) from None
-        except (ValueError, TypeError, AttributeError, OverflowError, MemoryError, RecursionError) as exc:
+        except MemoryError:  # within the budgets: the machine, not the file (never cached as a skip)
+            raise ScenarioFormatError(f"{src}: out of memory while unpickling ({n} bytes) at byte {pos}",
+                                      file=src, reason="out_of_memory") from None
+        except (ValueError, TypeError, AttributeError, OverflowError, RecursionError) as exc:
             what = "" if type(exc) is ValueError else f"{type(exc).__name__}: "
             raise ScenarioFormatError(
                 f"{src}: refused, not a ScenarioNet pickle pcm_lite can read safely: byte {pos - 1} "

@@ -12,10 +12,14 @@ The readers follow the semantics of MetaDrive's ``read_dataset_summary`` / scena
 goes through :class:`RestrictedUnpickler` (:class:`pcm_lite.data.safe_pickle.SafeUnpickler`): pcm_lite's own
 pickle interpreter, which allows numpy arrays and a few builtins, rebuilds arrays from validated parts and
 bounds what one file may build, so that a downloaded file can neither run code nor crash or exhaust the
-process. Only regular files are opened: a named pipe, a device or a symbolic link that leads out of the
-database folder is refused, and so is a file name in the summary that is not a plain name
-(``../x/sd_y.pkl``). :func:`pcm_lite.data.canonical.canonicalize` turns the raw dict into a
-:class:`pcm_lite.data.scenario.Scenario`; :func:`find_databases` lists every database under a folder of them.
+process. Only regular files are opened, and only inside the database folder: every scenario path is
+resolved (symbolic links included) and must stay inside the database's real path, so a named pipe, a device,
+a symbolic link leading out, a file name in the summary that is not a plain name (``../x/sd_y.pkl``), a
+mapping value with ``..`` (``../../outside``) and a mapped sub-folder that is a symbolic link leading out are
+all refused (``reason`` ``refused_file``), naming the file and the summary or mapping entry (so a merged
+database must hold its sub-databases inside its own folder). :func:`pcm_lite.data.canonical.canonicalize`
+turns the raw dict into a :class:`pcm_lite.data.scenario.Scenario`; :func:`find_databases` lists every
+database under a folder of them.
 """
 
 from __future__ import annotations
@@ -41,8 +45,8 @@ from pcm_lite.utils import atomic_write_bytes
 __all__ = [
     "ALLOWED_GLOBALS", "MAPPING_FILE", "SUMMARY_FILE", "MissingScenarioFilesError",
     "MissingScenarioFilesWarning", "NoDatabaseError", "RestrictedUnpickler", "ScenarioExistsError",
-    "ScenarioFormatError", "UnsafePickleError", "canonicalize", "export_file_name", "find_databases",
-    "is_scenario_file", "iter_scenarios", "load_scenario", "missing_files", "read_bytes",
+    "ScenarioFormatError", "UnsafePickleError", "canonicalize", "entry_problem", "export_file_name",
+    "find_databases", "is_scenario_file", "iter_scenarios", "load_scenario", "missing_files", "read_bytes",
     "read_dataset_summary", "read_scenario", "resolve_databases", "safe_load", "scenario_path",
     "write_dataset",
 ]
@@ -110,7 +114,8 @@ def read_bytes(path: str | os.PathLike, *, root: str | os.PathLike | None = None
     if root is not None:
         real, real_root = os.path.realpath(path), os.path.realpath(root)
         if os.path.commonpath([real, real_root]) != real_root:
-            raise _refused(path, f"a symbolic link to {real}, outside the database folder {root}")
+            how = "a symbolic link to" if os.path.islink(path) else "resolves (through a symbolic link) to"
+            raise _refused(path, f"{how} {real}, outside the database folder {root}")
     st = os.stat(path)  # follows links; opens nothing (opening a FIFO would block, a device may act)
     for test, kind in _KINDS:
         if test(st.st_mode):
@@ -198,12 +203,25 @@ def _name_problem(name: object) -> str:
 
 
 def _folder_problem(sub: object) -> str:
-    """Why a mapping value is not a relative folder ('' when it is one)."""
+    """Why a mapping value is not a folder inside the database ('' when it is one).
+
+    Only the text is judged here (no ``..`` part, not absolute); :func:`read_scenario` also resolves the
+    path, so that a sub-folder that is a symbolic link leading out is refused too."""
     if not isinstance(sub, str):
         return f"expected a folder name (str), got {type(sub).__name__} {short_repr(sub)}"
-    if "\0" in sub or os.path.isabs(sub):
+    if "\0" in sub or os.path.isabs(sub) or (os.altsep and sub.startswith(os.altsep)):
         return f"{short_repr(sub)} is not a folder relative to the database"
+    if ".." in Path(sub).parts or (os.altsep and ".." in sub.split(os.altsep)):
+        return f"{short_repr(sub)} points outside the database folder"
     return ""
+
+
+def entry_problem(mapping: dict[str, str], file: object) -> str:
+    """Why :func:`read_scenario` refuses a summary entry from its text alone, without touching the disk (''
+    when it does not): a file name that is not a plain name, or a mapping value that is no folder inside the
+    database. A lister must not stat such a path, only hand the entry to the reader, which counts it."""
+    sub = mapping.get(file, "") if isinstance(mapping, dict) and isinstance(file, str) else ""
+    return _name_problem(file) or _folder_problem(sub)
 
 
 def scenario_path(folder: str | os.PathLike, mapping: dict[str, str], file: str) -> Path:
@@ -297,9 +315,10 @@ def read_scenario(folder: str | os.PathLike, mapping: dict[str, str], file: str,
                   limits: ReadLimits | None = None) -> dict:
     """Read one scenario file of a database as its raw dict (``folder / mapping[file] / file``).
 
-    Restricted unpickling of a regular file that stays inside its folder (``mapping[file]``) after symbolic
-    links are resolved; a malformed file name or mapping value, a refused or broken file and a non-dict top
-    level raise :class:`ScenarioFormatError` naming the file (and the summary or mapping entry at fault).
+    Restricted unpickling of a regular file that stays inside the database ``folder`` after symbolic links
+    are resolved (a mapped sub-folder that is a link leading out is refused like a file that is one); a
+    malformed file name or mapping value, a refused or broken file and a non-dict top level raise
+    :class:`ScenarioFormatError` naming the file (and the summary or mapping entry at fault).
     (Unlike MetaDrive's reader this does not re-centre coordinates: the dict is exactly what the file holds.)
     """
     folder = Path(folder)
@@ -310,9 +329,17 @@ def read_scenario(folder: str | os.PathLike, mapping: dict[str, str], file: str,
     sub = mapping.get(file, "") if isinstance(mapping, dict) else ""
     problem = _folder_problem(sub)
     if problem:
-        raise ScenarioFormatError(f"{folder / MAPPING_FILE}: {file}: {problem}", file=str(folder / file),
-                                  key=file)
-    return _load_dict(folder / sub / file, folder / sub, limits)
+        reason = "refused_file" if isinstance(sub, str) else ""  # a path leading out / not a folder name
+        end = ": refused" if reason else ""
+        raise ScenarioFormatError(f"{folder / MAPPING_FILE}: {file}: {problem}{end}", file=str(folder / file),
+                                  key=file, reason=reason)
+    try:
+        return _load_dict(folder / sub / file, folder, limits)  # resolved inside the database itself
+    except ScenarioFormatError as e:
+        if e.reason == "refused_file" and sub and "outside the database" in str(e):
+            raise ScenarioFormatError(f"{folder / MAPPING_FILE}: {file}: mapped to {sub!r}: {e}", file=e.file,
+                                      key=file, reason=e.reason) from None
+        raise
 
 
 def load_scenario(path: str | os.PathLike, *, limits: ReadLimits | None = None) -> Scenario:

@@ -37,6 +37,10 @@ samples/s, fsynced. ``.npy`` also needs no dependency, is read by any numpy (``n
 and its reads are plain ``pread`` calls that are safe after ``fork`` and in any number of ``DataLoader``
 workers (HDF5 handles must not cross a fork). So no h5py.
 
+**Containment.** Every path a cache's files name (the index's shard names and ``samples_file``) and every
+file of a shard must resolve, symbolic links included, inside the cache folder (a shard's files inside their
+shard folder), and be a regular file; anything else is a :class:`CacheError` naming the file and the field.
+
 **Reading.** :class:`ShardDataset` reads a sample with one ``preadv`` per field into fresh arrays (no
 mapping: the pages go to the page cache, not to the process's resident memory, so memory stays flat however
 large the cache), opens its files lazily in each process (a ``DataLoader`` worker opens its own, never
@@ -163,10 +167,31 @@ def write_shard(shards_dir: Path, name: str, arrays: dict[str, np.ndarray], meta
     return final
 
 
+def inside(root: Path, path: Path, where: str, field: str) -> Path:
+    """``path`` resolved (symbolic links included), which must lie inside ``root`` resolved; else a
+    :class:`CacheError` naming ``where`` (the file that named the path) and ``field``."""
+    real, real_root = Path(path).resolve(), Path(root).resolve()
+    if real != real_root and real_root not in real.parents:
+        what = "" if where == str(path) else f"{path} "
+        raise CacheError(f"{where}: {field}: {what}resolves to {real}, outside {real_root}: refused",
+                         "rebuild the cache with pcm-lite preprocess (a cache never points out of itself)")
+    return real
+
+
+def _regular(path: Path, root: Path, field: str) -> Path:
+    """``path`` inside ``root`` and a regular file (a pipe or a device would block or act when opened)."""
+    real = inside(root, path, str(path), field)
+    if real.exists() and not real.is_file():
+        raise CacheError(f"{path}: {field}: not a regular file: refused")
+    return real
+
+
 def read_info(shard: Path) -> dict | None:
-    """The ``info.json`` of a shard folder, or ``None`` when it is missing or unreadable."""
+    """The ``info.json`` of a shard folder, or ``None`` when it is missing, unreadable, not a regular file
+    or leading out of the shard folder."""
     try:
-        return json.loads((shard / "info.json").read_text())
+        path = _regular(shard / "info.json", shard, "info")
+        return json.loads(path.read_text()) if path.is_file() else None
     except (OSError, ValueError):
         return None
 
@@ -194,6 +219,7 @@ def check_shard(shard: Path, cfg: FeatureConfig, identity_sha: str | None = None
     for k, (shape, dtype) in want.items():
         path = shard / f"{k}.npy"
         try:
+            _regular(path, shard, k)
             with open(path, "rb") as f:
                 got_shape, got_dtype, off = _npy_header(f)
                 size = os.fstat(f.fileno()).st_size
@@ -240,6 +266,18 @@ def read_index(cache: Path) -> dict:
     if not isinstance(index, dict) or index.get("format") != FORMAT:
         raise CacheError(f"{path}: format: {index.get('format') if isinstance(index, dict) else None!r}, "
                          f"expected {FORMAT!r}")
+    shards = index.get("shards")
+    if not isinstance(shards, list) or not all(isinstance(s, dict) for s in shards):
+        raise CacheError(f"{path}: shards: expected a list of shard entries")
+    for i, s in enumerate(shards):
+        name = s.get("name")
+        if not isinstance(name, str) or name in ("", ".", "..") or "/" in name or "\0" in name \
+                or (os.altsep and os.altsep in name):
+            raise CacheError(f"{path}: shards/{i}/name: {name!r} is not a shard folder name: refused")
+        inside(cache, cache / "shards" / name, str(path), f"shards/{i}/name")
+    if not isinstance(index.get("samples_file"), str):
+        raise CacheError(f"{path}: samples_file: expected a file name, got {index.get('samples_file')!r}")
+    inside(cache, cache / index["samples_file"], str(path), "samples_file")
     return index
 
 
@@ -250,11 +288,12 @@ class _Shard:
         self.fds: dict[str, tuple[int, int]] = {}
         self.meta_fd = None
         try:
-            self.meta_offsets = np.load(path / "meta_offsets.npy", allow_pickle=False)  # (n + 1,)
-            self.meta_fd = os.open(path / "meta.bin", os.O_RDONLY)
+            self.meta_offsets = np.load(_regular(path / "meta_offsets.npy", path, "meta_offsets"),
+                                        allow_pickle=False)  # (n + 1,)
+            self.meta_fd = os.open(_regular(path / "meta.bin", path, "meta"), os.O_RDONLY)
             n = len(self.meta_offsets) - 1
             for k, (shape, dtype) in fields.items():
-                fd = os.open(path / f"{k}.npy", os.O_RDONLY)
+                fd = os.open(_regular(path / f"{k}.npy", path, k), os.O_RDONLY)
                 self.fds[k] = (fd, 0)
                 with os.fdopen(os.dup(fd), "rb") as f:
                     got, got_dtype, off = _npy_header(f)
@@ -383,7 +422,9 @@ class ShardDataset(Dataset):
     def _read_table(self, cache: Path, index: dict) -> np.ndarray:
         path = cache / str(index.get("samples_file", ""))
         try:
-            table = np.load(path, allow_pickle=False)
+            table = np.load(_regular(path, cache, "samples_file"), allow_pickle=False)
+        except CacheError:
+            raise
         except (OSError, ValueError) as e:
             raise CacheError(f"{path}: samples_file: unreadable ({e})") from None
         if table.dtype != INDEX_DTYPE or table.shape != (int(index["samples"]),):
