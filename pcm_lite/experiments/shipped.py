@@ -147,7 +147,7 @@ def verify_shipped(variant: str = "pcm", folder: str | Path | None = None,
     if not isinstance(metrics, dict) or not metrics or not all(isinstance(m, dict) for m in metrics.values()):
         return {"max_abs_diff": math.nan, "max_rel_diff": math.nan, "ok": False, "metrics": {},
                 "worst": "its record holds no metrics to compare"}
-    if record.get("config") != cfg.to_dict():
+    if record.get("config") != json.loads(json.dumps(cfg.to_dict(), default=float)):  # as JSON stores it
         return {"max_abs_diff": math.nan, "max_rel_diff": math.nan, "ok": False, "metrics": {},
                 "worst": "its record's config differs from the checkpoint's"}
     tests = tests or record_test_sets([t for t in metrics])
