@@ -43,9 +43,9 @@ def _counting(monkeypatch) -> list:
     calls = []
     real = features.featurize_scenario
 
-    def wrapper(sc, cfg):
+    def wrapper(sc, cfg, **kw):
         calls.append(sc.id)
-        return real(sc, cfg)
+        return real(sc, cfg, **kw)
 
     monkeypatch.setattr(features, "featurize_scenario", wrapper)
     return calls

@@ -13,12 +13,19 @@ Every hostile file is built here in ``tmp_path`` (none is committed):
    wrong shapes and a config asking for d = 16384 are refused from metadata alone, before any full-tensor
    operation and before the model is built;
 5. the preprocess lock is an OS lock (a killed holder never blocks the next run), and a transient
-   ``MemoryError`` is counted for the run but never cached.
+   ``MemoryError`` is counted for the run but never cached;
+6. bounded work per file: 30 tracks sharing one 25,000-step state (1 MB, 74,760 windows) are one
+   ``too_many_samples`` skip before any sample is built (peak memory measured), a 10 MB scenario id (or a
+   long track id, dataset or city) one ``too_long_string`` skip; a full disk or a short write in
+   ``preprocess`` is one line naming the file, ``make-data --jobs 40`` starts no more workers than
+   scenarios, and a same-size rewrite with its mtime set back is not served from the feature cache.
 """
 
 from __future__ import annotations
 
+import builtins
 import json
+import multiprocessing as mp
 import os
 import pickle
 import resource
@@ -39,6 +46,8 @@ from pcm_lite.config import FeatureConfig, lite
 from pcm_lite.data import canonical, safe_globals, safe_pickle
 from pcm_lite.data import dataset as dataset_module
 from pcm_lite.data import scenarionet as sn
+from pcm_lite.data import shards as shards_module
+from pcm_lite.data import targets as targets_module
 from pcm_lite.data.dataset import ScenarioDataset, collate
 from pcm_lite.data.features import featurize_scenario
 from pcm_lite.data.limits import ReadLimits
@@ -578,3 +587,195 @@ def test_preprocess_never_writes_a_shard_with_a_transient_skip(db, tmp_path, mon
         preprocess([db], out, workers=1, shard_size=2, progress=False)
     assert not (out / "index.json").exists()
     assert preprocess([db], out, workers=1, shard_size=2, progress=False)["samples"] == 6
+
+
+# ------------------------------------------------------------------------ 6. bounded work per input file
+
+
+def _shared_long_file(tiny_raw_scenario, steps: int, tracks: int = 30) -> bytes:
+    """``tracks`` tracks that are one track dict (the pickle memo stores it once) of ``steps`` steps, no
+    tracks_to_predict: a window every 10 steps for each of them."""
+    raw = tiny_raw_scenario(9, length=steps)  # an id of its own
+    shared = raw["tracks"]["1"]
+    raw["tracks"] = {str(i): shared for i in range(tracks)}
+    raw["metadata"]["tracks_to_predict"], raw["metadata"]["object_summary"] = {}, {}
+    return pickle.dumps(raw, protocol=4)
+
+
+def test_a_small_file_of_many_windows_is_refused_before_its_samples_are_built(db, tiny_raw_scenario,
+                                                                               tmp_path, monkeypatch):
+    data = _shared_long_file(tiny_raw_scenario, 25_000)  # 2,492 windows x 30 tracks = 74,760 samples
+    assert len(data) < 1.1 * MB
+    add_files(db, {"sd_long_v0_shared.pkl": data})
+    calls = []
+    real = targets_module._target_problem
+    monkeypatch.setattr(targets_module, "_target_problem", lambda *a: calls.append(1) or real(*a))
+    ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
+    assert len(ds) == 6 and ds.num_scenarios == 3 and ds.skipped["too_many_samples"] == 1
+    msg = ds.skipped_files[0]["message"]
+    assert "sd_long_v0_shared.pkl" in msg and "ReadLimits.max_samples_per_file" in msg and "74760" in msg
+    assert len(calls) <= 20_000 + 2 * 30 + 3 * 2  # the selection stopped at the cap (+ the good files)
+    # its peak memory, in a process of its own: the import (~300 MB) and one scenario, no samples
+    code = ("import resource, sys; from pcm_lite.data.dataset import ScenarioDataset; "
+            "ds = ScenarioDataset(sys.argv[1], cache=False, verbose=False); "
+            "print(len(ds), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(db)], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PCM_LITE_CACHE": str(tmp_path / "c2")})
+    n, rss_kb = out.stdout.split()
+    assert n == "6" and int(rss_kb) < 1024 * 1024, out  # under 1 GB (it was 8.5 GB)
+
+
+def test_the_sample_cap_is_a_limit_that_can_be_widened(db, tiny_raw_scenario):
+    add_files(db, {"sd_long_v0_shared.pkl": _shared_long_file(tiny_raw_scenario, 500, tracks=5)})  # 5 x 42
+    tight = ScenarioDataset(db, FeatureConfig(), verbose=False, limits=ReadLimits(max_samples_per_file=200))
+    assert len(tight) == 6 and tight.skipped["too_many_samples"] == 1
+    assert "42 windows x 5 candidate tracks = 210" in tight.skipped_files[0]["message"]
+    wide = ScenarioDataset(db, FeatureConfig(), verbose=False, limits=ReadLimits(max_samples_per_file=210))
+    assert len(wide) == 6 + 210 and not wide.skipped_files
+
+
+def test_a_file_listing_its_targets_stays_under_any_sane_cap(tiny_raw_scenario):
+    """tracks_to_predict gives one window: the cap bounds the windows of files without it."""
+    scenario = sn.canonicalize(tiny_raw_scenario(0, length=5000), "x.pkl")
+    assert len(featurize_scenario(scenario, FeatureConfig(), max_samples=2)[0]) == 2
+
+
+def _long_id(raw, text):
+    raw["id"] = raw["metadata"]["id"] = raw["metadata"]["scenario_id"] = text
+
+
+def _long_track(raw, text):
+    raw["tracks"][text] = raw["tracks"].pop("3")
+
+
+def _long_dataset(raw, text):
+    raw["metadata"]["dataset"] = text
+
+
+def _long_city(raw, text):
+    raw["metadata"]["city"] = text
+
+
+@pytest.mark.parametrize("edit, key, size", [(_long_id, "id", 10 * MB), (_long_track, "tracks", 5000),
+                                             (_long_dataset, "metadata/dataset", 5000),
+                                             (_long_city, "metadata/city", 5000)],
+                         ids=["10 MB scenario id", "track id", "dataset", "city"])
+def test_a_long_string_copied_into_every_sample_is_a_counted_skip(db, tiny_raw_scenario, edit, key, size):
+    raw = tiny_raw_scenario(7)
+    edit(raw, "x" * size)
+    add_files(db, {"sd_long_v0_string.pkl": pickle.dumps(raw, protocol=4)})
+    ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
+    assert len(ds) == 6 and ds.skipped["too_long_string"] == 1
+    d = ds.skipped_files[0]
+    assert d["key"] == key and f"has {size} characters" in d["message"] and len(d["message"]) < 400
+    assert "ReadLimits.max_string_chars = 1024" in d["message"] and len(ds.report()) < 1000
+    assert max(len(json.dumps(m)) for m in ds.meta) < 1000
+    wide = ScenarioDataset(db, FeatureConfig(), verbose=False, limits=ReadLimits(max_string_chars=size))
+    assert not wide.skipped_files and wide.num_scenarios == 4
+
+
+def test_the_real_ids_and_names_are_far_under_the_string_cap(real_dir):
+    ds = ScenarioDataset(real_dir, FeatureConfig(), verbose=False)
+    longest = max(len(str(m[k])) for m in ds.meta for k in ("scenario_id", "track_id", "dataset", "city"))
+    assert 0 < longest <= 64 < ReadLimits().max_string_chars
+
+
+def _dev_full(real_open, victim: str):
+    """``open`` that gives /dev/full (every write: no space left) for the file named ``victim``."""
+    def fake(path, mode="r", *args, **kw):
+        return real_open("/dev/full" if Path(path).name == victim else path, mode, *args, **kw)
+    return fake
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_full_disk_in_preprocess_is_one_line_naming_the_file(db, tmp_path, monkeypatch, capsys, workers):
+    monkeypatch.setattr(shards_module, "open", _dev_full(builtins.open, "map.npy"), raising=False)
+    line = one_line_cli(capsys, ["preprocess", str(db), "--out", str(tmp_path / "pre"), "--workers", workers,
+                                 "--shard-size", "2", "--no-progress"])
+    assert "error: no space left on device while writing " in line and "map.npy" in line, line
+    assert "requested" not in line and "free space on that disk" in line
+
+
+def test_a_short_write_names_the_file_instead_of_byte_counts(db, tmp_path):
+    """A file size limit makes the kernel write part of a shard file, as a full disk does: numpy's tofile
+    said "N requested and M written"; the shard writer names the file and the problem."""
+    code = ("import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, resource.RLIM_INFINITY)); "
+            "from pcm_lite.cli.main import main; sys.exit(main(sys.argv[1:]))")
+    out = subprocess.run([sys.executable, "-c", code, "preprocess", str(db), "--out", str(tmp_path / "pre"),
+                          "--workers", "1", "--no-progress"], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PCM_LITE_CACHE": str(tmp_path / "c2")})
+    err = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert out.returncode == 2 and len(err) == 1, out.stderr
+    assert "requested" not in err[0] and ".npy" in err[0] and "File too large" in err[0], err[0]
+
+
+def test_make_data_starts_no_more_workers_than_scenarios(tmp_path, monkeypatch, capsys):
+    pools = []
+    real = mp.get_context
+
+    class Spy:
+        def __init__(self, method):
+            self.ctx = real(method)
+
+        def Pool(self, n):
+            pools.append(n)
+            return self.ctx.Pool(n)
+
+    monkeypatch.setattr(mp, "get_context", Spy)
+    assert main(["make-data", "--city", "gridtown", "--n", "1", "--jobs", "40", "--out", str(tmp_path / "a"),
+                 "--no-progress"]) == 0
+    assert pools == []  # one scenario: generated in this process
+    assert main(["make-data", "--city", "gridtown", "--n", "3", "--jobs", "40", "--out", str(tmp_path / "b"),
+                 "--no-progress"]) == 0
+    assert pools == [3]
+    names = sorted(p.name for p in (tmp_path / "b").glob("sd_*.pkl"))
+    assert len(names) == 3
+    assert (tmp_path / "a" / names[0]).read_bytes() == (tmp_path / "b" / names[0]).read_bytes()
+
+
+def _rewrite_same_size(path: Path, raw: dict) -> None:
+    """Write ``raw`` over ``path`` in place (the same inode), keeping its size and setting its mtime back."""
+    st = path.stat()
+    data = pickle.dumps(raw, protocol=4)
+    assert len(data) == st.st_size
+    with open(path, "r+b") as f:  # in place: the same inode
+        f.write(data)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    now = path.stat()
+    assert (now.st_size, now.st_mtime_ns, now.st_ino) == (st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+@pytest.mark.parametrize("steps", [81, 3000], ids=["small file, hashed whole", "a change inside"])
+def test_a_same_size_rewrite_with_its_mtime_set_back_is_not_served_stale(tmp_path, tiny_raw_scenario, steps):
+    db = tmp_path / "db"
+    sn.write_dataset(db, [tiny_raw_scenario(i, length=steps) for i in range(2)])
+    victim = sorted(db.glob("sd_*.pkl"))[0]
+    raw = pickle.loads(victim.read_bytes())
+    victim.write_bytes(pickle.dumps(raw, protocol=4))
+    first = ScenarioDataset(db, FeatureConfig(), verbose=False)
+    assert first.shards_built == 1 and ScenarioDataset(db, FeatureConfig(), verbose=False).shards_loaded == 1
+    assert (victim.stat().st_size > 2 * dataset_module.STAMP_BYTES) == (steps > 81)
+    raw["tracks"]["1"]["state"]["position"][40, 1] += 0.5  # a valid future step of target 1, inside the file
+    _rewrite_same_size(victim, raw)
+    again = ScenarioDataset(db, FeatureConfig(), verbose=False)
+    assert again.shards_built == 1 and again.shards_loaded == 0
+    i = next(k for k, m in enumerate(again.meta) if m["track_id"] == "1" and m["source"] == str(victim))
+    assert not np.array_equal(again[i]["target"], first[i]["target"])
+    assert ScenarioDataset(db, FeatureConfig(), verbose=False).shards_loaded == 1  # unchanged: cached
+
+
+def test_the_cache_stamp_opens_no_pipe_and_no_file_outside(tmp_path, tiny_raw_scenario):
+    db = tmp_path / "db"
+    sn.write_dataset(db, [tiny_raw_scenario(0)])
+    fifo = db / "sd_fifo_v0_a.pkl"
+    os.mkfifo(fifo)
+    out = tmp_path / "outside.pkl"
+    out.write_bytes(pickle.dumps(tiny_raw_scenario(1), protocol=4))
+    (db / "sd_link_v0_b.pkl").symlink_to(out)
+    limits = ReadLimits()
+    assert dataset_module.file_stamp(fifo, fifo.stat(), db, limits) == ""  # never opened: no blocking
+    assert dataset_module.file_stamp(db / "sd_link_v0_b.pkl", out.stat(), db, limits) == ""
+    good = next(db.glob("sd_pcm*.pkl"))
+    assert dataset_module.file_stamp(good, good.stat(), db, limits).count(":") == 2

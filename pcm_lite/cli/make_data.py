@@ -63,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write into an --out folder that make-data did not make, and overwrite scenario "
                              "files of the same name (nothing else is replaced)")
     parser.add_argument("--jobs", type=positive_int, default=1,
-                        help="worker processes (same output for any value)")
+                        help="worker processes, at most one per scenario (same output for any value)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -28,8 +28,9 @@ Decisions (the format leaves them open):
   (``tracks/12/state/position``), whatever went wrong: a wrong type anywhere (an int ``ts``, a string
   ``current_time_index``, a list where a dict belongs) never escapes as a bare ``TypeError``. A scenario with
   more agents or map features than :class:`pcm_lite.data.limits.ReadLimits` allows is refused with
-  ``reason`` ``too_many_agents`` / ``too_many_map_features``. Running out of memory is no property of the
-  file: it raises ``reason`` ``out_of_memory``, which a dataset never caches.
+  ``reason`` ``too_many_agents`` / ``too_many_map_features``, and an id or name longer than
+  ``ReadLimits.max_string_chars`` (each sample's meta copies it) with ``too_long_string``. Running out of
+  memory is no property of the file: it raises ``reason`` ``out_of_memory``, which a dataset never caches.
 """
 
 from __future__ import annotations
@@ -198,6 +199,17 @@ def _implausible(ctx: _Ctx, key_path: str, bad: np.ndarray, values: np.ndarray, 
     step = int(np.argmax(bad))
     return ctx.error(key_path, f"{what} {float(values[step]):.4g} at valid step {step} is implausible "
                                f"({bound})", reason="implausible_value")
+
+
+def _text(value: object, ctx: _Ctx, key_path: str, limits: ReadLimits, what: str = "the text") -> str:
+    """``str(value)``, refused (``too_long_string``, the text left out of the message) when it holds more than
+    ``limits.max_string_chars`` characters: every sample's meta copies the ids and names of its file."""
+    text = value if isinstance(value, str) else str(value)
+    if len(text) > limits.max_string_chars:
+        raise ctx.error(key_path, f"{what} has {len(text)} characters ({short_repr(text, 40)}), more than "
+                                  f"ReadLimits.max_string_chars = {limits.max_string_chars}: refused",
+                        reason="too_long_string")
+    return text
 
 
 def _check_motion(arrays: dict, valid: np.ndarray, ctx: _Ctx, where: str, size_key: str,
@@ -454,13 +466,13 @@ def _target_ids(ttp: object, tracks: dict, ctx: _Ctx) -> list[str]:
                         f"expected a dict or a list of track ids, got {_got(ttp)}")
     ids = []
     for key, info in items:
-        where = f"metadata/tracks_to_predict/{short_repr(key, 30) if not isinstance(key, str) else key}"
+        where = f"metadata/tracks_to_predict/{key[:60] if isinstance(key, str) else short_repr(key, 30)}"
         tid = info["track_id"] if isinstance(info, dict) and "track_id" in info else key
         if not isinstance(tid, (str, int, np.integer)) or isinstance(tid, bool):
             raise ctx.error(where, f"expected a track id, got {_got(tid)}")
         tid = str(tid)
         if tid not in tracks:
-            raise ctx.error(where, f"{tid!r} is not a track")
+            raise ctx.error(where, f"{short_repr(tid)} is not a track")
         ids.append(tid)
     return ids
 
@@ -512,12 +524,14 @@ def _canonicalize(raw: dict, source: str, ctx: _Ctx, limits: ReadLimits) -> Scen
         raise ctx.error("id", "missing key")
     if not isinstance(sid, (str, int, np.integer)) or isinstance(sid, bool):
         raise ctx.error("id", f"expected a str, got {_got(sid)}")
+    sid = _text(sid, ctx, "id", limits, "the scenario id")
 
     ctx.where = "length"
     ctx.T = _infer_length(raw, md, ctx, limits)
     if legacy:
         ctx.counts["fixed: legacy top level without metadata adapted"] += 1
-    dataset = str(md.get("dataset", ""))
+    dataset = _text(md.get("dataset", ""), ctx, "metadata/dataset", limits, "the dataset name")
+    city = _text(md.get("city") or md.get("map") or "", ctx, "metadata/city", limits, "the city name")
     sdc = md.get("sdc_id")
     if sdc is not None and (not isinstance(sdc, (str, int, np.integer)) or isinstance(sdc, bool)):
         raise ctx.error("metadata/sdc_id", f"expected a track id, got {_got(sdc)}")
@@ -525,17 +539,17 @@ def _canonicalize(raw: dict, source: str, ctx: _Ctx, limits: ReadLimits) -> Scen
 
     tracks: dict[str, Track] = {}
     for key, tr in raw["tracks"].items():
-        tid = str(key)  # legacy files use int keys
+        tid = _text(key, ctx, "tracks", limits, "a track id")  # legacy files use int keys
         ctx.where = f"tracks/{tid}"
         if tid in tracks:
             raise ctx.error(f"tracks/{tid}", "duplicate track id (int and str keys collide)")
         tracks[tid] = _track(tid, tr, ctx, dataset, sdc_id, limits)
     if sdc_id is not None and sdc_id not in tracks:
-        raise ctx.error("metadata/sdc_id", f"{sdc_id!r} is not a track")
+        raise ctx.error("metadata/sdc_id", f"{short_repr(sdc_id)} is not a track")
 
     map_features: dict[str, MapFeature] = {}
     for key, feat in raw["map_features"].items():
-        ctx.where = f"map_features/{key}"
+        ctx.where = f"map_features/{_text(key, ctx, 'map_features', limits, 'a map feature id')}"
         mf = _map_feature(str(key), feat, ctx)
         if mf is not None:
             map_features[mf.id] = mf
@@ -559,7 +573,7 @@ def _canonicalize(raw: dict, source: str, ctx: _Ctx, limits: ReadLimits) -> Scen
     ctx.where = "metadata"
     metadata = dict(md, pcm_lite_counts=dict(ctx.counts))
     return Scenario(
-        id=str(sid),
+        id=sid,
         dataset=dataset,
         length=ctx.T,
         tracks=tracks,
@@ -568,7 +582,7 @@ def _canonicalize(raw: dict, source: str, ctx: _Ctx, limits: ReadLimits) -> Scen
         current_time_index=cti,
         sdc_id=sdc_id,
         tracks_to_predict=targets,
-        city=str(md.get("city") or md.get("map") or ""),
+        city=city,
         source=source,
         metadata=metadata,
     )

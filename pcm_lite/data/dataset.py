@@ -7,8 +7,10 @@
 * **Cache.** Each folder is cut into shards of ``shard_size`` scenario files; a shard is stored under
   ``pcm_lite.paths.cache_dir() / "features"`` as one compressed ``.npz`` (arrays + the meta list as JSON
   text), named by the folder, the feature-config hash ``cfg.key()`` and the shard number. Inside it records
-  its identity: the resolved folder, every file's name, size and mtime, the config, the reader's
-  :class:`pcm_lite.data.limits.ReadLimits` and :data:`CACHE_VERSION`, plus what it skipped and why.
+  its identity: the resolved folder, every file's name, size, mtime and :func:`file_stamp` (inode, ctime and
+  a hash of its first and last 64 KB: a rewrite of the same size with its mtime set back is no longer served
+  stale), the config, the reader's :class:`pcm_lite.data.limits.ReadLimits` and :data:`CACHE_VERSION`, plus
+  what it skipped and why.
   Loading uses ``np.load(allow_pickle=False)`` (no pickle ever); a shard whose identity differs (a file
   changed, added or removed) or that cannot be read (corrupt, truncated) is rebuilt. A shard is written to a
   unique temporary file in the cache folder, fsynced and renamed, so a crash or a second process never
@@ -35,6 +37,7 @@ import json
 import logging
 import os
 import re
+import stat
 import warnings
 import zipfile
 from collections import Counter
@@ -76,6 +79,10 @@ FILE_SKIP_REASONS: dict[str, str] = {
                            "global, over the reader's budgets, or a field of the wrong type or shape",
     "too_many_agents": "more tracks than ReadLimits.max_agents",
     "too_many_map_features": "more map features than ReadLimits.max_map_features",
+    "too_many_samples": "its targets would give more samples than ReadLimits.max_samples_per_file (counted "
+                        "before any sample is built)",
+    "too_long_string": "an id or name that every sample's meta copies (scenario id, track id, dataset, "
+                       "city) is longer than ReadLimits.max_string_chars",
     "implausible_value": "a track holds a physically implausible value at a valid step: a position far from "
                          "the scene (ReadLimits.max_position_offset), a speed over ReadLimits.max_speed or a "
                          "length or width outside (0, ReadLimits.max_size]",
@@ -116,21 +123,61 @@ FIELDS: tuple[str, ...] = tuple(field_shapes(FeatureConfig()))
 # folder listing and shard identity
 
 
+#: bytes of each end of a scenario file that :func:`file_stamp` hashes (a file up to twice this: all of it)
+STAMP_BYTES = 64 << 10
+
+
+def file_stamp(path: Path, st: os.stat_result, folder: Path, limits: ReadLimits) -> str:
+    """What ties a cached shard to a file beyond its size and mtime: ``<inode>:<ctime_ns>:<hash>``.
+
+    A rewrite of the same size whose mtime is set back (``os.utime``) keeps both, so the feature cache
+    would serve the old samples; the ctime changes with every write and no ``utime`` sets it back, the
+    inode with every replacement, and the BLAKE2b hash of the first and last :data:`STAMP_BYTES` (all of a
+    file up to 128 KB) checks the content itself where a file system keeps neither stable. Measured with the
+    page cache warm: 150-270 us a file (a full hash: 2 ms for a 1.2 MB real file). A file the reader refuses
+    without opening it (not a regular file, leading out of ``folder``, over ``limits.max_file_bytes``) is
+    not opened here either: ``""``.
+    """
+    if not stat.S_ISREG(st.st_mode) or st.st_size > limits.max_file_bytes:
+        return ""
+    real, root = os.path.realpath(path), os.path.realpath(folder)
+    if os.path.commonpath([real, root]) != root:
+        return ""
+    h = hashlib.blake2b(digest_size=16)
+    fd = os.open(real, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
+    try:
+        now = os.fstat(fd)
+        if not stat.S_ISREG(now.st_mode):  # swapped since the stat
+            return ""
+        h.update(os.pread(fd, STAMP_BYTES, 0))
+        if now.st_size > STAMP_BYTES:
+            h.update(os.pread(fd, STAMP_BYTES, max(STAMP_BYTES, now.st_size - STAMP_BYTES)))
+    finally:
+        os.close(fd)
+    return f"{now.st_ino}:{now.st_ctime_ns}:{h.hexdigest()}"
+
+
 def _folder_listing(folder: Path, limits: ReadLimits) -> tuple[list[tuple], dict]:
-    """Every scenario file of a database as ``(name, path, size, mtime_ns)`` (size -1: missing), + mapping."""
+    """Every scenario file of a database as ``(name, path, size, mtime_ns, stamp)`` (size -1: missing; stamp:
+    :func:`file_stamp`), and the mapping."""
 
     _, files, mapping = read_dataset_summary(folder, check_file_existence=False, limits=limits)
     out = []
     for name in files:
         p = scenario_path(folder, mapping, name)
         if entry_problem(mapping, name):  # a name or mapping value leading out: refused when read, no stat
-            out.append((name, p, 0, 0))
+            out.append((name, p, 0, 0, ""))
             continue
         try:
             st = p.stat()  # follows links; a pipe or a device is refused when read, never opened here
-            out.append((name, p, int(st.st_size), int(st.st_mtime_ns)))
         except (OSError, ValueError):
-            out.append((name, p, -1, -1))
+            out.append((name, p, -1, -1, ""))
+            continue
+        try:
+            stamp = file_stamp(p, st, folder, limits)
+        except OSError as e:  # unreadable (permissions): the reader counts it; a later fix changes the stamp
+            stamp = f"unreadable:{e.errno}"
+        out.append((name, p, int(st.st_size), int(st.st_mtime_ns), stamp))
     return out, mapping
 
 
@@ -138,7 +185,8 @@ def _shard_identity(folder: Path, files: list[tuple], cfg: FeatureConfig, limits
     """The JSON text a cached shard must match exactly to be used."""
     return json.dumps({
         "version": CACHE_VERSION, "folder": str(folder),
-        "files": [[str(name), os.path.relpath(p, folder), size, mtime] for name, p, size, mtime in files],
+        "files": [[str(name), os.path.relpath(p, folder), size, mtime, stamp]
+                  for name, p, size, mtime, stamp in files],
         "config": asdict(cfg), "limits": limits.to_dict(),
     }, sort_keys=True, default=str)
 
@@ -183,7 +231,9 @@ def _read_one(folder: Path, mapping: dict, name, p: Path, cfg: FeatureConfig, li
     except _DATA_ERRORS as e:  # OSError (permissions, I/O), ...: still only this file
         return _skip(p, "unreadable_scenario", f"{p}: {type(e).__name__}: {e}")
     try:
-        got, sk = features.featurize_scenario(scenario, cfg)
+        got, sk = features.featurize_scenario(scenario, cfg, max_samples=limits.max_samples_per_file)
+    except features.TooManyTargetsError as e:  # counted before any sample was built
+        return _skip(p, e.reason, str(e))
     except MemoryError:
         return _skip(p, "out_of_memory", f"{p}: out of memory while featurising it (not cached: read again "
                                          "next time)")
@@ -204,7 +254,7 @@ def _build_shard(files, mapping, folder: Path, cfg: FeatureConfig, limits: ReadL
     skipped: Counter = Counter()
     skipped_files: list[dict] = []
     scenarios: list[list[str]] = []  # [file, scenario id] of every scenario read
-    for name, p, size, _ in files:
+    for name, p, size, *_ in files:
         if bar is not None:
             bar.update(1)
         if size < 0:

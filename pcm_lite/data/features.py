@@ -79,6 +79,7 @@ from pcm_lite.data.batch import AGENT_FEATURES, F_A, F_M, MAP_FEATURES, MAP_TYPE
 from pcm_lite.data.scenario import AGENT_TYPES, Scenario
 from pcm_lite.data.targets import (  # noqa: F401  (re-exported: the selection is part of this module's API)
     TARGET_RULES,
+    TooManyTargetsError,
     anchor_steps,
     candidate_targets,
     choose_anchor,
@@ -511,9 +512,14 @@ def featurize(scenario: Scenario, track_id: str, anchor: int, cfg: FeatureConfig
     return featurize_prepared(prepare_scenario(scenario, cfg), track_id, anchor, cfg)
 
 
-def featurize_scenario(scenario: Scenario, cfg: FeatureConfig) -> tuple[list[dict], Counter]:
-    """Samples for every target of :func:`target_selection`, and a ``Counter`` of skip reasons."""
-    targets, skipped = target_selection(scenario, cfg)
+def featurize_scenario(scenario: Scenario, cfg: FeatureConfig, *,
+                       max_samples: int | None = None) -> tuple[list[dict], Counter]:
+    """Samples for every target of :func:`target_selection`, and a ``Counter`` of skip reasons.
+
+    ``max_samples``: raise :class:`TooManyTargetsError` when the scenario would give more samples, before
+    building any (a dataset passes ``ReadLimits.max_samples_per_file``).
+    """
+    targets, skipped = target_selection(scenario, cfg, max_targets=max_samples)
     samples: list[dict] = []
     if not targets:
         return samples, skipped

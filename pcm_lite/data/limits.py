@@ -17,6 +17,22 @@ tracks range 0.3-13 m). A track outside them makes its file a counted skip (``im
 feature with a point farther than ``max_position_offset`` from the reference is dropped and counted. Heights
 are not read (no feature uses them), so they are not checked.
 
+**Bounded output.** The memory a file makes the dataset build is its samples (58 KB each at the lite sizes,
+425 KB at the paper's) times their number, which neither the pickle budgets nor the caps above bound: 30
+tracks sharing one state dict of 25,000 steps fit in 833 KB (the pickle memo stores the dict once, the ~30 MB
+it unfolds to stay under ``min_bytes``, and 30 agents and 25,000 steps are each within ``max_agents`` and
+``max_steps``, which bound one factor each), yet at a window every 10 steps they are 74,760 samples (8.5 GB
+measured). So a file may give at most ``max_samples_per_file`` samples, counted from the chosen (track,
+window) pairs before any sample is built; more makes it a counted skip (``too_many_samples``). The most any
+real file gives here is 173 at the default options and 8,522 with every track of a 20 s Waymo scene at every
+step (``--targets all --stride 1``, the most the options can ask); the cap, 20,000, leaves 2.3x over that (and
+115x at the defaults) and holds a file's samples to 1.2 GB at the lite sizes. There is no cap per run: a real
+dataset in memory may rightly be large (nuScenes at the paper's sizes: 14 GB), and one too large for memory is
+preprocessed and streamed. Every id or name copied into each sample's meta (the scenario id, the track ids,
+the dataset and city names) holds at most ``max_string_chars`` characters (1,024; the real ones hold up to 32,
+a nuScenes token, and a nuScenes prediction window's id about 76), else the file is a counted skip
+(``too_long_string``).
+
 ``ReadLimits()`` is generous for every real database seen so far (Waymo scenes hold up to a few hundred
 agents and under 2,000 map features, real files build under 10x their size); pass your own to
 :class:`pcm_lite.data.dataset.ScenarioDataset` (``limits=``) or to the readers of
@@ -51,6 +67,10 @@ class ReadLimits:
     max_coordinate: float = 1e8  #: metres the scene's reference may lie from the origin
     max_speed: float = 100.0  #: m/s, the norm of a track's recorded velocity at a valid step
     max_size: float = 30.0  #: metres; a track's length and width at a valid step lie in (0, max_size]
+    #: samples one file may give ((track, window) pairs chosen as targets); more: ``too_many_samples``
+    max_samples_per_file: int = 20_000
+    #: characters of an id or name that every sample's meta copies (scenario id, track ids, dataset, city)
+    max_string_chars: int = 1024
 
     def elements_for(self, file_bytes: int) -> int:
         """The unfolded element budget of a file of ``file_bytes`` bytes."""

@@ -267,7 +267,7 @@ def _write_index(out: Path, entries: list[dict], cfg: FeatureConfig, limits: Rea
         num_scenarios += len(rows) - len(dups)
         shards.append({"name": e["name"], "identity_sha": hashlib.sha256(e["identity"].encode()).hexdigest(),
                        "n": int(info["n"]), "folder": str(e["folder"]), "files": len(e["files"])})
-        listing += [[e["folder"].name, str(name), size, mtime] for name, _, size, mtime in e["files"]]
+        listing += [[e["folder"].name, str(name), size, mtime] for name, _, size, mtime, *_ in e["files"]]
     table = np.concatenate(parts) if parts else np.zeros(0, INDEX_DTYPE)
     buf = io.BytesIO()
     np.lib.format.write_array(buf, table, allow_pickle=False)

@@ -18,10 +18,11 @@ A *cache folder* (written by :func:`pcm_lite.data.preprocess.preprocess`, ``pcm-
 **One identity with the in-memory cache.** A shard is the featurised samples of a run of ``shard_size``
 scenario files of one folder: the same files, the same builder
 (:func:`pcm_lite.data.dataset._build_shard`) and the same identity text
-(:func:`pcm_lite.data.dataset._shard_identity`: the folder, every file's name, size and mtime, the feature
-config, the reader's limits, the cache version) as :class:`pcm_lite.data.dataset.ScenarioDataset`'s shards;
-only the storage differs (uncompressed, one file per field, so that a sample is read without decompressing
-its neighbours). A changed file or config changes the identity of exactly the shards it touches.
+(:func:`pcm_lite.data.dataset._shard_identity`: the folder, every file's name, size, mtime and
+:func:`~pcm_lite.data.dataset.file_stamp`, the feature config, the reader's limits, the cache version) as
+:class:`pcm_lite.data.dataset.ScenarioDataset`'s shards; only the storage differs (uncompressed, one file
+per field, so that a sample is read without decompressing its neighbours). A changed file or config changes
+the identity of exactly the shards it touches.
 
 **Atomic shards.** A shard is written into a temporary folder (``shards/.<name>.*.tmp``), every file
 fsynced, ``info.json`` last, and the folder renamed into place; a crash leaves a temporary folder (removed by
@@ -52,6 +53,7 @@ demand (:attr:`ShardDataset.meta` is a lazy sequence).
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -107,15 +109,36 @@ def motion_category(target: np.ndarray, target_mask: np.ndarray, dt: float = 0.1
 # writing and checking one shard
 
 
+class _Chunks:
+    """A file as numpy's ``write_array`` sees it: only ``write``, so it writes in chunks through Python's own
+    file (whose short write on a full disk raises ``OSError(ENOSPC)``), never with ``ndarray.tofile``
+    (whose short write raises a bare "N requested and M written" that says neither why nor where)."""
+
+    def __init__(self, f) -> None:
+        self.write = f.write
+
+
 def _write_file(path: Path, data) -> None:
-    """Write bytes or an ``.npy`` array to ``path`` and fsync it (inside a shard's temporary folder)."""
-    with open(path, "wb") as f:
-        if isinstance(data, np.ndarray):
-            np.lib.format.write_array(f, np.ascontiguousarray(data), allow_pickle=False)
-        else:
-            f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    """Write bytes or an ``.npy`` array to ``path`` and fsync it (inside a shard's temporary folder).
+
+    A failed write names ``path``: a full disk raises ``OSError(ENOSPC)`` whose message says "no space left on
+    device while writing <path>", any other ``OSError`` (a file size limit, an I/O error) gets ``path`` as its
+    ``filename``.
+    """
+    try:
+        with open(path, "wb") as f:
+            if isinstance(data, np.ndarray):
+                np.lib.format.write_array(_Chunks(f), np.ascontiguousarray(data), allow_pickle=False)
+            else:
+                f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        if e.errno == errno.ENOSPC:
+            raise OSError(errno.ENOSPC, f"no space left on device while writing {path}", str(path)) from e
+        if e.filename is None:
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+        raise
 
 
 def _fsync_dir(folder: Path) -> None:

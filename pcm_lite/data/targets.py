@@ -16,7 +16,16 @@ import numpy as np
 from pcm_lite.config import FeatureConfig
 from pcm_lite.data.scenario import Scenario
 
-__all__ = ["TARGET_RULES", "anchor_steps", "candidate_targets", "choose_anchor", "target_selection"]
+__all__ = ["TARGET_RULES", "TooManyTargetsError", "anchor_steps", "candidate_targets", "choose_anchor",
+           "target_selection"]
+
+
+class TooManyTargetsError(ValueError):
+    """A file whose chosen (track, window) pairs exceed ``max_targets`` (a dataset passes
+    ``ReadLimits.max_samples_per_file``): raised before any sample is built, so that a small file (tracks
+    sharing one long state) cannot make the dataset build gigabytes of samples."""
+
+    reason = "too_many_samples"
 
 def choose_anchor(scenario: Scenario, cfg: FeatureConfig) -> int:
     """The anchor step t_H: ``current_time_index`` if it leaves T_H - 1 earlier steps, else T_H - 1 (= 20).
@@ -50,12 +59,15 @@ def anchor_steps(scenario: Scenario, cfg: FeatureConfig) -> list[int]:
     return list(range(first, last + 1, stride)) or [first]
 
 
-def target_selection(scenario: Scenario, cfg: FeatureConfig) -> tuple[list[tuple[str, int]], Counter]:
+def target_selection(scenario: Scenario, cfg: FeatureConfig, *,
+                     max_targets: int | None = None) -> tuple[list[tuple[str, int]], Counter]:
     """Targets that can give a sample, as ``(track_id, anchor)``, and a ``Counter`` of the skipped ones.
 
     Candidates are ``scenario.tracks_to_predict`` filtered to ``cfg.predict_types`` (at the file's anchor) or,
     when the file lists none, the tracks of those types that ``cfg.target_rule`` accepts at each anchor of
     :func:`anchor_steps` (module docstring). Targets come in anchor order, then in the file's track order.
+    ``max_targets``: raise :class:`TooManyTargetsError` as soon as more targets than that are chosen (the
+    selection stops there: its cost is bounded too).
     """
     if cfg.target_rule not in TARGET_RULES:
         raise ValueError(f"FeatureConfig.target_rule must be one of {TARGET_RULES}, got {cfg.target_rule!r}")
@@ -77,8 +89,10 @@ def target_selection(scenario: Scenario, cfg: FeatureConfig) -> tuple[list[tuple
         skipped["ambiguous_anchor"] += len(cands)
         return [], skipped
     benchmark = cfg.target_rule == "benchmark" and not listed
-    targets = []
-    for anchor in anchor_steps(scenario, cfg):
+    targets: list[tuple[str, int]] = []
+    anchors = anchor_steps(scenario, cfg)
+    check = max_targets is not None and len(anchors) * len(cands) > max_targets  # else it cannot be reached
+    for anchor in anchors:
         for tid in cands:
             tr = scenario.tracks[tid]
             reason = _target_problem(tr.valid, anchor, cfg)
@@ -88,6 +102,12 @@ def target_selection(scenario: Scenario, cfg: FeatureConfig) -> tuple[list[tuple
                 skipped[reason] += 1
             else:
                 targets.append((tid, anchor))
+        if check and len(targets) > max_targets:
+            src = scenario.source or f"scenario {scenario.id[:60]!r}"
+            raise TooManyTargetsError(
+                f"{src}: more than {max_targets} samples (ReadLimits.max_samples_per_file) among its "
+                f"{len(anchors)} windows x {len(cands)} candidate tracks = {len(anchors) * len(cands)} "
+                "(track, window) pairs: refused before building them")
     return targets, skipped
 
 

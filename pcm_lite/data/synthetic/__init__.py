@@ -126,13 +126,17 @@ def generate_many(tasks: Iterable[tuple], jobs: int = 1, chunksize: int = 4) -> 
     """Yield :func:`generate_scenario` for each ``(city, seed, index)`` task, in order.
 
     ``jobs > 1`` generates in that many worker processes (``fork`` where available: ``spawn`` re-imports
-    ``__main__``, which fails for stdin scripts), ``chunksize`` tasks at a time; the scenarios are the same
-    for any ``jobs`` (each is a pure function of its task). A task may carry a fourth item, the split name
-    written to ``metadata["split"]`` (what :func:`make_dataset` passes).
+    ``__main__``, which fails for stdin scripts), but never more than there are tasks (as ``preprocess``
+    caps its workers at its shards: ``--jobs 40`` for one scenario starts no pool at all), ``chunksize``
+    tasks at a time (fewer when that leaves a worker idle); the scenarios are the same for any ``jobs`` (each
+    is a pure function of its task). A task may carry a fourth item, the split name written to
+    ``metadata["split"]`` (what :func:`make_dataset` passes).
     """
     tasks = [tuple(t) for t in tasks]
+    jobs = min(int(jobs), len(tasks))
     if jobs > 1:
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        chunksize = max(1, min(int(chunksize), len(tasks) // jobs))
         with mp.get_context(method).Pool(jobs) as pool:
             yield from pool.imap(_generate_task, tasks, chunksize=chunksize)
     else:
