@@ -104,8 +104,8 @@ def latent_rows(reg, variants: dict[str, dict[int, str]], test: Path, cfg: Confi
                 ds, cfg = open_dataset([test], mcfg.features, verbose=False), mcfg
             s = latent_sensitivity(model, make_loader(ds, batch_size=64), draws=2, seed=seed)
             hist = reg.get(key).get("history") or []
-            ratio = next((h["l_do_over_gmm"] for h in reversed(hist) if h.get("l_do_over_gmm") is not None),
-                         None)
+            last = next((h for h in reversed(hist) if h.get("train_gmm")), {})
+            ratio = last["train_l_do"] / abs(last["train_gmm"]) if last.get("train_l_do") is not None else None
             rows.append({"run": f"{name}, seed {seed}", "z_minus": s["z_minus"], "z_plus": s["z_plus"],
                          "ratio": s["z_minus"] / s["z_plus"] if s["z_plus"] > 0 else math.nan,
                          "l_do_over_gmm": ratio if ratio is not None else math.nan})
@@ -115,5 +115,5 @@ def latent_rows(reg, variants: dict[str, dict[int, str]], test: Path, cfg: Confi
 LATENT_COLUMNS = [
     ("run", "run"), ("z_minus", "shift when Z_M^- is redrawn (m²)"),
     ("z_plus", "shift when Z_M^+ is redrawn (m²)"),
-    ("ratio", "Z_M^- / Z_M^+"), ("l_do_over_gmm", "L_do / GMM, last epoch"),
+    ("ratio", "Z_M^- / Z_M^+"), ("l_do_over_gmm", "L_do / |GMM|, last epoch"),
 ]

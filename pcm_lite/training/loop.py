@@ -534,14 +534,15 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
 
 
 def _loss_terms(parts: list[dict]) -> dict:
-    """The epoch's mean GMM and L_do terms and their ratio ``L_do / GMM`` (Eq. 7's two scales side by side;
-    logged when the loss reports them)."""
+    """The epoch's mean GMM and L_do terms and their ratio ``L_do / |GMM|`` (Eq. 7's two scales side by side;
+    the NLL turns negative once sigma is small, hence the magnitude; logged when the loss reports them)."""
     gmm = [p["gmm"] for p in parts if "gmm" in p]
     l_do = [p["l_do"] for p in parts if "l_do" in p]
     if not gmm or not l_do:
         return {}
     g, d = float(np.mean(gmm)), float(np.mean(l_do))
-    return {"train_gmm": g, "train_l_do": d, "l_do_over_gmm": d / g if g != 0 and math.isfinite(g) else None}
+    return {"train_gmm": g, "train_l_do": d,
+            "l_do_over_gmm": d / abs(g) if g != 0 and math.isfinite(g) else None}
 
 
 def _cpu(state: dict) -> dict:

@@ -98,7 +98,8 @@ class DatasetStyle:
 
 SOURCE = DatasetStyle(
     name="source",
-    description="the four cities, 10 Hz tracks, full maps, a marking before every stop junction",
+    description="the four cities, 10 Hz tracks, full maps, a marking before every stop junction (the map's "
+                "only stop cue: no dataset has stop signs)",
     factor="none",
 )
 _MAP = dict(lane_step=5.0, drop_types=("DRIVEWAY", "LANE_BIKE_LANE", "CROSSWALK"), generic_lines=True,
