@@ -105,7 +105,8 @@ def latent_rows(reg, variants: dict[str, dict[int, str]], test: Path, cfg: Confi
             s = latent_sensitivity(model, make_loader(ds, batch_size=64), draws=2, seed=seed)
             hist = reg.get(key).get("history") or []
             last = next((h for h in reversed(hist) if h.get("train_gmm")), {})
-            ratio = last["train_l_do"] / abs(last["train_gmm"]) if last.get("train_l_do") is not None else None
+            has = last.get("train_l_do") is not None
+            ratio = last["train_l_do"] / abs(last["train_gmm"]) if has else None
             rows.append({"run": f"{name}, seed {seed}", "z_minus": s["z_minus"], "z_plus": s["z_plus"],
                          "ratio": s["z_minus"] / s["z_plus"] if s["z_plus"] > 0 else math.nan,
                          "l_do_over_gmm": ratio if ratio is not None else math.nan})
