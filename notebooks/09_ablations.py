@@ -291,7 +291,7 @@ if RESULTS_JSON:
 # point of both sweeps): `--quick` (1 seed, 3 values each of $k$ and $\lambda$, small generated datasets, about a minute on 2 cores:
 # the README's Run times)
 # or the full plan (3 seeds for the zero-shot table and the ablation, every sweep point, larger generated
-# datasets, about 1.5 h; `--skip k lambda` about an hour). It writes markdown + CSV tables (`ablation`, `k_sensitivity`, `lambda_sensitivity`,
+# datasets, about 1 h 45 min; `--skip k` about 1.5 h). It writes markdown + CSV tables (`ablation`, `k_sensitivity`, `lambda_sensitivity`,
 # `zero_shot`, ...), figures and `SUMMARY.md`. One table is a diagnosis rather than a paper table: `manoeuvre`
 # splits each test set's minFDE6 by how much the future turns (straight < 10°, gentle 10-45°, turn > 45°,
 # `pcm_lite.experiments.tables.heading_change_deg`), which shows *where* a zero-shot model loses to constant velocity.
@@ -383,7 +383,7 @@ if not found:
     print("No results on this machine yet. Make them with\n"
           "  pcm-lite course run --sweep --k 0.2 0.8 --lambdas 0 1   # this notebook, 4 runs (~2 min)\n"
           "  pcm-lite reproduce --quick                              # every table, 1 seed (~1 min)\n"
-          "  pcm-lite reproduce                                      # the full plan, 3 seeds (~1.5 h)\n"
+          "  pcm-lite reproduce                                      # the full plan, 3 seeds (~1 h 45 min)\n"
           "and run this cell again.")
 
 

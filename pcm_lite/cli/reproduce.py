@@ -6,7 +6,7 @@ k and lambda sensitivities, the latency table and the qualitative figure, and wr
 figures and ``SUMMARY.md`` to ``--out``::
 
     pcm-lite reproduce --quick          # ~1 min on 2 cores: small generated datasets, 1 seed, a smoke run
-    pcm-lite reproduce                  # ~1.5 h on 2 cores: 400 source scenarios, 3 seeds
+    pcm-lite reproduce                  # ~1 h 45 min on 2 cores: 400 source scenarios, 3 seeds
 """
 
 from __future__ import annotations

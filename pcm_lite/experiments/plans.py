@@ -129,14 +129,14 @@ def quick_plan() -> Plan:
 
 
 def full_plan() -> Plan:
-    """``reproduce`` (about 1.5 h on 2 cores; ``--skip k lambda`` about an hour): 400 generated source-dataset
-    scenarios (3,681 samples) and 40 test scenarios per dataset, 20 epochs, 3 seeds for the zero-shot tables
-    and the ablation, every sweep point of the paper (1 seed), and the one-city extrapolation test (1 seed).
-    22 distinct training runs.
+    """``reproduce`` (about 1 h 45 min on 2 cores; ``--skip k`` about 1.5 h): 400 generated source-dataset
+    scenarios (3,681 samples) and the final test sets (40 scenarios per dataset, generator seed 1002), at most
+    30 epochs with early stopping (patience 4), 3 seeds for the zero-shot tables and the ablation, the k grid
+    and a log-scale lambda grid (1 seed), and the one-city extrapolation test (1 seed). 23 distinct training
+    runs.
 
-    Measured in one call on 2 cores (load ~2): the zero-shot tables' and the ablation's 12 runs, data
-    generation included, finished after 51 min; the first 6 of the sweeps' 8 runs took 31 min more (about
-    10 min per run, 2 at a time)."""
+    Measured on 2 cores (load ~2): ``--skip k --real`` (19 runs, 2 at a time, then the extrapolation test and
+    the real-data tables) took 89 min, 69 of them training and evaluation (about 7-8 min per run)."""
     return Plan(
         name="full",
         seeds=[0, 1, 2],

@@ -450,7 +450,7 @@ def closing_note(plan: Plan, headline: dict, walls: dict, n_runs: int, summary_p
                 "runs end to end. With this little training the learned models are far from converged, and "
                 "constant velocity, which needs no training, can beat them; the numbers say nothing about "
                 f"which method is better. Here: {nums}. The comparison needs the full run, "
-                "`pcm-lite reproduce` (about 1.5 h on 2 cores; its results are in the README).")
+                "`pcm-lite reproduce` (about 1 h 45 min on 2 cores; its results are in the README).")
     return f"{text}\nTables, figures and wall times: {summary_path}"
 
 
