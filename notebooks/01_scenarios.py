@@ -42,7 +42,7 @@
 # *A Generalizable Physics-guided Causal Model for Trajectory Prediction in Autonomous Driving* (arXiv 2602.13936,
 # ICRA 2026).
 #
-# **Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 11 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 
 # %%

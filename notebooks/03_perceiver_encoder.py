@@ -38,7 +38,7 @@
 # $\mathbf{Z}_M$ and the Perceiver-like encoder $g_{\theta_1}$) and IV-B (sizes). The attention formula is the
 # paper's Eq. (4). Code: `pcm_lite.model.attention` (attention blocks) and `pcm_lite.model.encoder`.
 #
-# **Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 13 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL=True` (paper
 # sizes, through papermill) takes longer.
 

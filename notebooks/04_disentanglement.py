@@ -40,7 +40,7 @@
 # (intervention loss) of III-E, and the choice $k = 0.5$, $\lambda = 1$ of IV-B. Code: `pcm_lite.model.disentangle`,
 # `pcm_lite.model.pcm`, `pcm_lite.model.losses`.
 #
-# **Run time**: about 9 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 14 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL=True` (paper
 # sizes, through papermill) takes longer.
 

@@ -40,7 +40,7 @@
 # (arXiv 2602.13936, ICRA 2026), Section III-D (CausalODE decoder: physics-guided neural ODE, causal attention
 # module, Eq. (3)–(4)), and IV-B (8 decoder layers, sizes). Code: `pcm_lite.model.decoder`, `pcm_lite.model.pcm`.
 #
-# **Run time**: about 6 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 10 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. `FULL=True` (paper
 # sizes, through papermill) takes longer.
 

@@ -39,7 +39,7 @@
 # arXiv 2602.13936 (ICRA 2026): Section IV-C (metrics), IV-D (baselines), IV-E (Tables I-II), IV-G
 # (qualitative examples, Fig. 3).
 #
-# **Run time**: about 8 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 16 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. The models are
 # loaded, not trained, and evaluated on 12 development test scenarios per dataset; `FULL = True` evaluates them on
 # the 40 final test scenarios per dataset that the README and the models' records report; the tables with three

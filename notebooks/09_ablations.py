@@ -42,7 +42,7 @@
 # (arXiv 2602.13936, ICRA 2026), Section IV-F (ablation study: Table III, Table IV "impact of $k$", Fig. 4
 # "sensitivity of $\lambda$").
 #
-# **Run time**: about 14 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 23 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs. A sweep of the
 # paper's grids is 9 such runs; `FULL = True` trains on the whole source split for 10 epochs.
 

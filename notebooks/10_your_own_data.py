@@ -38,7 +38,7 @@
 # (arXiv 2602.13936, ICRA 2026), Section IV-A (datasets converted with ScenarioNet and UniTraj; cross-dataset
 # evaluation) and IV-C (metrics).
 #
-# **Run time**: about 6 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
+# **Run time**: about 9 s on 2 CPU cores with the defaults (measured by `pcm-lite course run`, see
 # `notebooks/manifest.json`); expect several times longer on a machine busy with other jobs.
 
 # %%
