@@ -186,7 +186,8 @@ def plot_ablation(rows: list[dict], path=None, metric: str = "minFDE6"):
 def plot_sweep(rows: list[dict], param: str, path=None, noise: dict | None = None):
     """minADE6 and minFDE6 (unseen-set mean) against the swept ``param`` (k: Table IV, lambda: Fig. 4).
 
-    The value axes start at 0 m, so a change is drawn against the whole error. Where the sweep has several
+    The value axes start at 0 m, so a change is drawn against the whole error; a grid spanning two decades or
+    more (lambda 0, 0.01 ... 100) is drawn on a symmetric log axis, so that its small values stay apart. Where the sweep has several
     seeds, a band shows ± std per point. ``noise``: ``{metric: (mean, std, n_seeds)}`` of the default model
     (the zero-shot PCM-lite over its seeds) draws that seed-to-seed spread as a grey band around its mean,
     the yardstick a sweep's differences have to beat; without it the figure says that no spread was measured.
@@ -213,7 +214,12 @@ def plot_sweep(rows: list[dict], param: str, path=None, noise: dict | None = Non
             noted = noted or "band: ± std over the sweep's seeds"
         ax.plot(xs, means, marker="o", color="tab:red", label="unseen-set mean")
         ax.set(xlabel=label, ylabel=f"unseen {metric} (m)")
+        positive = [x for x in xs if x > 0]
+        if positive and max(positive) / min(positive) >= 100:  # a log-scale grid: symlog keeps 0 on the axis
+            ax.set_xscale("symlog", linthresh=min(positive))
+            ax.set(xlabel=f"{label} (symmetric log scale)")
         ax.set_xticks(xs)
+        ax.set_xticklabels([f"{x:g}" for x in xs])
         _from_zero(ax, tops)
     _outside_legend(axes[1])
     fig.suptitle(f"Sensitivity to {label} ({noted or '1 seed per point: seed noise not measured'})",
