@@ -190,7 +190,8 @@ def plot_sweep(rows: list[dict], param: str, path=None, noise: dict | None = Non
     more (lambda 0, 0.01 ... 100) is drawn on a symmetric log axis, so that its small values stay apart.
     Where the sweep has several seeds, a band shows ± std per point. ``noise``: ``{metric: (mean, std,
     n_seeds)}`` of the default model (the zero-shot PCM-lite over its seeds) draws that seed-to-seed spread as
-    a grey band around its mean, the yardstick a sweep's differences have to beat; without it the figure says that no spread was measured.
+    a grey band around its mean, the yardstick a sweep's differences have to beat; without it the figure says
+    that no spread was measured.
     """
     plt = _plt()
     label = "λ" if param == "lambda" else param
