@@ -29,9 +29,9 @@ Decisions where the paper is silent (quoted in notebook 05):
   integrated from them (``theta = theta_S + (pi/2) tanh(Phi c_theta)``, ``v = max(v_S + 10 m/s Phi c_v,
   0)``, ``p = p_S + int (v e(theta) - v_S e(theta_S)) dt``). Every mode is then a path a car can drive: its
   tangent is its heading, it never runs backwards, a car at rest does not slide sideways, and an error of
-  the correction costs what a steering or throttle error costs at that speed. Why: on real recordings the
-  map-frame correction was the part that failed (the rollouts alone scored better than the full model on
-  nuScenes); a correction in the rollout's own frame cannot push a path sideways off the road by itself.
+  the correction costs what a steering or throttle error costs at that speed. The price, measured against
+  the map-frame head with the same data, recipe and seed: about 0.25 m more minFDE6 on the generated
+  validation and development sets, and no clear change on real recordings (the README gives the numbers).
   ``Phi`` is a clamped cubic B-spline over the horizon (:func:`bspline_basis`, ``cfg.residual_basis_size``
   = 8 control points per channel, 0 with zero slope at t_H, weights zero at init: an untrained decoder
   predicts exactly the rollout). ``"frenet"``: along- and across-track offsets in the rollout's frame, the
