@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import inspect
+import math
 import os
 import random
 import tempfile
@@ -250,6 +251,18 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> Pat
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def json_safe(obj):
+    """``obj`` with every non-finite float replaced by None (dicts, lists and tuples walked), so that
+    ``json.dumps(..., allow_nan=False)`` writes valid JSON instead of a bare ``NaN``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

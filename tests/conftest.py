@@ -127,3 +127,20 @@ def real_dir() -> Path:
     if path is None:
         pytest.skip("real ScenarioNet data (../shared/scenarionet-real) not present")
     return path
+
+
+def add_files(db: Path, files: dict, sub: str = "") -> None:
+    """Add scenario files (``None``: list only) to a written database, into ``db/sub``, and to its summary and
+    mapping: how the hostile-file tests plant a bad file beside good ones."""
+    import pickle
+
+    from pcm_lite.data import scenarionet as sn
+
+    summary, _, mapping = sn.read_dataset_summary(db, check_file_existence=False)
+    for name, data in files.items():
+        if data is not None:
+            (db / sub / name).parent.mkdir(parents=True, exist_ok=True)
+            (db / sub / name).write_bytes(data)
+        summary[name], mapping[name] = {}, sub
+    (db / sn.SUMMARY_FILE).write_bytes(pickle.dumps(summary, protocol=4))
+    (db / sn.MAPPING_FILE).write_bytes(pickle.dumps(mapping, protocol=4))

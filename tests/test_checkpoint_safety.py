@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import errno
 import json
-import math
 import os
 import socket
 import subprocess
@@ -33,7 +32,7 @@ from pcm_lite.model.checkpoint import (
     save_checkpoint,
 )
 from pcm_lite.training.resume import best_epoch
-from pcm_lite.utils import atomic_write_text
+from pcm_lite.utils import atomic_write_text, json_safe
 
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
@@ -280,16 +279,6 @@ CRASHER = textwrap.dedent("""
 CRASH_POINTS = [("replace", 1), ("replace", 2), ("replace", 4), ("replace", 6), ("fsync", 4)]
 
 
-def _finite_or_none(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    return obj
-
-
 def check_consistent(out: Path) -> dict:
     """The run folder's files are readable and agree; returns last.pt's content."""
     last = read_checkpoint(out / "last.pt", resumable=True)
@@ -297,7 +286,7 @@ def check_consistent(out: Path) -> dict:
     history = json.loads((out / "history.json").read_text())
     with open(out / "train_log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert history == _finite_or_none(last["metrics"])  # history.json writes a NaN as null (valid JSON)
+    assert history == json_safe(last["metrics"])  # history.json writes a NaN as null (valid JSON)
     assert len(rows) == len(last["step_log"]) == last["global_step"]
     assert [int(r["step"]) for r in rows] == list(range(1, last["global_step"] + 1))
     assert best["epoch"] == best_epoch(last["metrics"])

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import add_files
 
 from pcm_lite.cli.inspect import collect_stats
 from pcm_lite.config import FeatureConfig
@@ -243,17 +244,6 @@ def test_hostile_files_leave_the_process_alive(tmp_path, tiny_raw_scenario):
     assert out.stdout.strip() == f"refused {len(paths)}"
 
 
-def _add_files(db: Path, files: dict[str, bytes | None]) -> None:
-    """Add files (``None``: list only) to a written database and to its summary and mapping."""
-    summary, _, mapping = sn.read_dataset_summary(db, check_file_existence=False)
-    for name, data in files.items():
-        if data is not None:
-            (db / name).write_bytes(data)
-        summary[name], mapping[name] = {}, ""
-    (db / sn.SUMMARY_FILE).write_bytes(pickle.dumps(summary, protocol=4))
-    (db / sn.MAPPING_FILE).write_bytes(pickle.dumps(mapping, protocol=4))
-
-
 @pytest.fixture
 def db(tmp_path, tiny_raw_scenario) -> Path:
     """Three good tiny scenarios (2 targets each)."""
@@ -266,7 +256,7 @@ def db(tmp_path, tiny_raw_scenario) -> Path:
                                   "memo bomb", "10^6-deep lists"])
 def test_a_database_with_a_hostile_file_trains_on_the_others(db, tiny_raw_scenario, case):
     make, match = HOSTILE[case]
-    _add_files(db, {"sd_evil_v0_x.pkl": make(tiny_raw_scenario(7))})
+    add_files(db, {"sd_evil_v0_x.pkl": make(tiny_raw_scenario(7))})
     ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
     assert len(ds) == 6 and ds.num_scenarios == 3
     assert ds.skipped["unreadable_scenario"] == 1 and len(ds.skipped_files) == 1
@@ -397,7 +387,7 @@ def bad_entries(db, tmp_path) -> dict[str, str]:
     os.symlink("/dev/zero", db / "sd_zero_v0_b.pkl")
     expected = {"sd_fifo_v0_a.pkl": "a named pipe", "sd_zero_v0_b.pkl": "/dev/zero, outside the database",
                 "sd_out_v0_c.pkl": "outside the database folder"}
-    _add_files(db, dict.fromkeys(expected))
+    add_files(db, dict.fromkeys(expected))
     return expected
 
 
@@ -428,7 +418,7 @@ def test_fifo_device_and_escaping_link_are_skipped_and_counted(db, bad_entries, 
 def test_summary_keys_outside_the_folder_are_refused(db, tmp_path, tiny_raw_scenario):
     (tmp_path / "x").mkdir()
     sn.write_dataset(tmp_path / "x", [tiny_raw_scenario(9)])
-    _add_files(db, {"../x/sd_pcm-synthetic_v0_tiny-9.pkl": None})
+    add_files(db, {"../x/sd_pcm-synthetic_v0_tiny-9.pkl": None})
     ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
     assert len(ds) == 6 and ds.skipped["refused_file"] == 1
     assert "points outside the database folder" in ds.skipped_files[0]["message"]
@@ -438,7 +428,7 @@ def test_summary_keys_outside_the_folder_are_refused(db, tmp_path, tiny_raw_scen
 
 def test_duplicate_scenario_ids_are_read_once_and_counted(db, tmp_path):
     first = sorted(p for p in db.iterdir() if p.name.startswith("sd_"))[0]
-    _add_files(db, {"sd_copy_v0_0.pkl": first.read_bytes()})
+    add_files(db, {"sd_copy_v0_0.pkl": first.read_bytes()})
     ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
     assert len(ds) == 6 and ds.num_scenarios == 3 and ds.skipped["duplicate_scenario_id"] == 1
     assert "already read from" in ds.skipped_files[0]["message"]
@@ -497,7 +487,7 @@ def test_malformed_fields_are_one_counted_skip_naming_file_and_field(db, tiny_ra
     mutate, expected = MALFORMED[case]
     raw = tiny_raw_scenario(5)
     mutate(raw)
-    _add_files(db, {"sd_bad_v0_5.pkl": pickle.dumps(raw, protocol=4)})
+    add_files(db, {"sd_bad_v0_5.pkl": pickle.dumps(raw, protocol=4)})
     ds = ScenarioDataset(db, FeatureConfig(), verbose=False)
     assert len(ds) == 6 and ds.skipped["unreadable_scenario"] == 1
     (skip,) = ds.skipped_files
@@ -524,7 +514,7 @@ def test_agent_and_map_caps_are_counted(db, tiny_raw_scenario):
     raw = tiny_raw_scenario(6)
     for i in range(10, 30):
         raw["tracks"][str(i)] = raw["tracks"]["3"]
-    _add_files(db, {"sd_crowd_v0_6.pkl": pickle.dumps(raw, protocol=4)})
+    add_files(db, {"sd_crowd_v0_6.pkl": pickle.dumps(raw, protocol=4)})
     limits = ReadLimits(max_agents=20, max_map_features=100)
     ds = ScenarioDataset(db, FeatureConfig(), verbose=False, limits=limits)
     assert len(ds) == 6 and ds.skipped["too_many_agents"] == 1

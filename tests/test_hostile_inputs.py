@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import add_files
 
 from pcm_lite.cli.inspect import collect_stats
 from pcm_lite.cli.main import main
@@ -70,18 +71,6 @@ MB = 2**20
 def _tmp_cache(tmp_path, monkeypatch):
     """Every test gets its own empty feature cache."""
     monkeypatch.setenv("PCM_LITE_CACHE", str(tmp_path / "cache"))
-
-
-def add_files(db: Path, files: dict[str, bytes], sub: str = "") -> None:
-    """Add scenario files to a written database (into ``db/sub``) and to its summary and mapping."""
-    summary, _, mapping = sn.read_dataset_summary(db, check_file_existence=False)
-    for name, data in files.items():
-        if data is not None:
-            (db / sub / name).parent.mkdir(parents=True, exist_ok=True)
-            (db / sub / name).write_bytes(data)
-        summary[name], mapping[name] = {}, sub
-    (db / sn.SUMMARY_FILE).write_bytes(pickle.dumps(summary, protocol=4))
-    (db / sn.MAPPING_FILE).write_bytes(pickle.dumps(mapping, protocol=4))
 
 
 @pytest.fixture

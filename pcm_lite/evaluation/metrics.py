@@ -93,6 +93,24 @@ def offroad_share(
     lane centre line; counted = valid and ``|p| + max half width <= R``, R the radius within which no lane
     piece can be missing from the sample.
     """
+    count, on = offroad_points(points, valid, map_feats, map_mask, half_width, map_radius, default_half_width)
+    n = count.sum(-1)  # (B,)
+    off = (count & ~on).sum(-1).float() / n.clamp(min=1).float()
+    return torch.where(n > 0, off, torch.full_like(off, math.nan))
+
+
+def offroad_points(
+    points: torch.Tensor,
+    valid: torch.Tensor,
+    map_feats: torch.Tensor,
+    map_mask: torch.Tensor,
+    half_width: torch.Tensor | None = None,
+    map_radius: float | None = None,
+    default_half_width: float = DEFAULT_HALF_WIDTH,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per point of ``points (B, N, 2)``: ``(counted, on the road)``, two bool ``(B, N)`` tensors, by the rule
+    of :func:`offroad_share` (same arguments). ``N`` may hold several paths of one sample end to end (all
+    modes), judged against that sample's map once."""
     pts = map_feats[..., :2].float()  # (B, P, L, 2)
     mk = map_mask.bool()  # (B, P, L)
     B, P, L = mk.shape
@@ -132,9 +150,7 @@ def offroad_share(
         # |q - a - u d|^2 = |q|^2 - 2 q.a + |a|^2 - 2 u (q - a).d + u^2 |d|^2
         dist2 = (q * q).sum(-1)[..., None] - 2 * qa + aa[:, None] - 2 * u * rd + u * u * dd[:, None]
         on[:, t0 : t0 + step] = ((dist2 <= hw2[:, None]) & seg_ok[:, None]).any(-1)  # (B, t)
-    n = count.sum(-1)  # (B,)
-    off = (count & ~on).sum(-1).float() / n.clamp(min=1).float()
-    return torch.where(n > 0, off, torch.full_like(off, math.nan))
+    return count, on
 
 
 def _with_anchor(points: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -254,14 +270,19 @@ def compute_metrics(
 
 def _offroad_modes(traj, mask, map_feats, map_mask, map_half_width, map_radius):
     """``(share of all modes' points off-road, share of modes > OFFROAD_MODE_SHARE off-road)``, each ``(B,)``
-    (NaN without a map or where nothing counts); ``traj (B, m, T, 2)``, ``mask (B, T)``."""
+    (NaN without a map or where nothing counts); ``traj (B, m, T, 2)``, ``mask (B, T)``. The m paths are
+    judged end to end in one pass against each sample's map; the first value is the mean of the modes'
+    shares."""
     B, m, T, _ = traj.shape
     if map_feats is None or map_mask is None:
         nan = torch.full((B,), math.nan, device=traj.device)
         return nan, nan.clone()
-    rep = lambda x: None if x is None else x.repeat_interleave(m, dim=0)  # noqa: E731 (B m, ...)
-    share = offroad_share(traj.reshape(B * m, T, 2), rep(mask), rep(map_feats), rep(map_mask),
-                          rep(map_half_width), map_radius).view(B, m)  # (B, m), NaN where nothing counts
+    count, on = offroad_points(traj.reshape(B, m * T, 2), mask.repeat(1, m), map_feats, map_mask,
+                               map_half_width, map_radius)
+    count, on = count.view(B, m, T), on.view(B, m, T)
+    n_pts = count.sum(-1)  # (B, m)
+    share = torch.where(n_pts > 0, (count & ~on).sum(-1).float() / n_pts.clamp(min=1).float(),
+                        torch.full((B, m), math.nan, device=traj.device))  # (B, m)
     ok = torch.isfinite(share)
     n = ok.sum(-1)  # (B,)
     pooled = torch.where(ok, share, torch.zeros_like(share)).sum(-1) / n.clamp(min=1)

@@ -21,7 +21,6 @@ from torch import nn
 from pcm_lite.data.batch import MAP_FEATURES
 from pcm_lite.evaluation.metrics import compute_metrics
 from pcm_lite.model import disentangle
-from pcm_lite.model.decoder import kinematic_context
 
 
 class RolloutOnly(nn.Module):
@@ -44,16 +43,10 @@ class RolloutOnly(nn.Module):
         return {"traj": traj, "logits": out["logits"]}
 
 
-def _decode(model: nn.Module, batch, z_m: torch.Tensor, enc: tuple) -> torch.Tensor:
+def _decode(model: nn.Module, z_m: torch.Tensor, enc: tuple, rollout: torch.Tensor | None) -> torch.Tensor:
     """Predicted means (B, m, T, 2) with the map embedding replaced by ``z_m`` (B, P, d)."""
     z_x, _, agent_valid, map_valid = enc
     ctx, _ = model.encoder(z_x, z_m, agent_valid, map_valid, False)  # (B, num_latents, d)
-    rollout = None
-    if model.cfg.use_ode:
-        kin = None
-        if model.decoder.ode_context_dim:
-            kin = kinematic_context(batch.agents, batch.agents_mask)
-        rollout = model.decoder.rollout(batch.state0, kin)
     return model.decoder(ctx, rollout)["traj"][..., :2]
 
 
@@ -74,14 +67,15 @@ def latent_sensitivity(model: nn.Module, loader, draws: int = 2, seed: int = 0) 
             enc = model.embed(batch)
             z_m = enc[1]  # (B, P, d)
             n_plus = disentangle.num_invariant(z_m.shape[-1], model.cfg.k)
-            base = _decode(model, batch, z_m, enc)  # (B, m, T, 2)
+            rollout = model.rollout(batch)  # (B, m, T, 4): independent of Z_M, computed once per batch
+            base = _decode(model, z_m, enc, rollout)  # (B, m, T, 2)
             valid = batch.target_mask.bool()[:, None, :]  # (B, 1, T)
             w = valid.expand(-1, base.shape[1], -1).float()
             for _ in range(draws):
                 for key, sl in (("z_minus", slice(n_plus, None)), ("z_plus", slice(0, n_plus))):
                     z = z_m.clone()
                     z[..., sl] = torch.randn(z[..., sl].shape, generator=gen)
-                    moved = ((_decode(model, batch, z, enc) - base) ** 2).sum(-1)  # (B, m, T)
+                    moved = ((_decode(model, z, enc, rollout) - base) ** 2).sum(-1)  # (B, m, T)
                     per = (moved * w).sum((-1, -2)) / w.sum((-1, -2)).clamp(min=1)  # (B,)
                     tot[key] += float(per.sum()) / draws
             n += len(batch)

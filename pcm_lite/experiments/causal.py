@@ -50,13 +50,16 @@ def spurious_rows(reg, methods: dict[str, dict[int, str]], baselines: dict[str, 
     preds = {name: [(m, c) for m, c, _ in _models(reg, keys)] for name, keys in methods.items()}
     preds.update({name: [(p, cfg)] for name, p in baselines.items()})
     per: dict[str, dict[str, np.ndarray]] = {}
-    rows = []
+    rows, scenes = [], []
     for name, models in preds.items():
         fde = {d: [] for d in data}
         rel = []
         for model, mcfg in models:
             for d, ds in data.items():
-                fde[d].append(np.asarray(evaluate(model, None, mcfg, dataset=ds)["per_sample"]["minFDE6"]))
+                res = evaluate(model, None, mcfg, dataset=ds)
+                fde[d].append(np.asarray(res["per_sample"]["minFDE6"]))
+                if d == SPURIOUS and not scenes:  # the same samples, in the same order, for every method
+                    scenes = [scene_key(m) for m in res["meta"]]
             rel.append(marking_reliance(model, loaders[SOURCE_NAME]))
         per[name] = {d: np.nanmean(np.stack(v), axis=0) for d, v in fde.items()}
         ratios = [float(np.nanmean(a) / np.nanmean(b)) for a, b in zip(fde[SPURIOUS], fde[SOURCE_NAME])]
@@ -74,8 +77,6 @@ def spurious_rows(reg, methods: dict[str, dict[int, str]], baselines: dict[str, 
     verdict = ""
     a, b = reference
     if a in per and b in per:
-        scenes = [scene_key(m) for m in evaluate(preds[a][0][0], None, preds[a][0][1],
-                                                   dataset=data[SPURIOUS])["meta"]]
         d, lo, hi = scene_bootstrap(per[a][SPURIOUS] - per[b][SPURIOUS], scenes)
         word = ("the intervention helps" if hi < 0 else "the intervention hurts" if lo > 0
                 else "no difference that this test can resolve")

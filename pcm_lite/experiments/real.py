@@ -159,11 +159,12 @@ def headline_rows(results: dict, reference: str = "Wayformer-lite") -> tuple[lis
                 row["vs_ref"] = "–"
             rows.append(row)
         speed = np.asarray([m.get("speed", math.nan) for m in metas], dtype=float)
+        fde = {name: _per_sample_mean(results[name][dom], "minFDE6") for name in methods}  # (N,) each
         for label, lo, hi in SPEED_BINS:
             sel = (speed >= lo) & (speed < hi)
             row = {"domain": dom, "speed": label, "n": int(sel.sum())}
             for name in methods:
-                v = _per_sample_mean(results[name][dom], "minFDE6")[sel]
+                v = fde[name][sel]
                 row[name] = float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
             speed_rows.append(row)
     return rows, speed_rows

@@ -93,6 +93,16 @@ class PCM(nn.Module):
             out["attn"] = {k: [a[:B] for a in v] for k, v in attn.items()}
         return out
 
+    def rollout(self, batch: Batch) -> torch.Tensor | None:
+        """The neural-ODE rollouts S ``(B, m, T, 4)`` from s(t_H) (and, with ``cfg.ode_context =
+        "kinematic"``, the measured yaw rate and acceleration); None without ``cfg.use_ode``."""
+        if not self.cfg.use_ode:
+            return None
+        kin = None
+        if self.decoder.ode_context_dim:
+            kin = kinematic_context(batch.agents, batch.agents_mask)  # (B, 2)
+        return self.decoder.rollout(batch.state0, kin)
+
     def forward(self, batch: Batch, generator=None, intervene: bool | None = None,
                 return_attn: bool = False) -> dict:
         """Predict m modes for every sample; see the class docstring."""
@@ -102,13 +112,8 @@ class PCM(nn.Module):
         do = "context_do" in enc
         if do:
             ctx = torch.cat([ctx, enc["context_do"]])  # (2B, num_latents, d)
-        rollout = rollout_in = None
-        if self.cfg.use_ode:
-            kin = None
-            if self.decoder.ode_context_dim:  # cfg.ode_context = "kinematic": measured yaw rate, acceleration
-                kin = kinematic_context(batch.agents, batch.agents_mask)  # (B, 2)
-            rollout = self.decoder.rollout(batch.state0, kin)  # (B, m, 60, 4), shared by both branches
-            rollout_in = torch.cat([rollout, rollout]) if do else rollout
+        rollout = self.rollout(batch)  # (B, m, 60, 4) or None, shared by both branches
+        rollout_in = torch.cat([rollout, rollout]) if do and rollout is not None else rollout
         dec = self.decoder(ctx, rollout_in, return_attn)
         out = {"traj": dec["traj"][:B], "logits": dec["logits"][:B]}
         if do:

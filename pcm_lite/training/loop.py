@@ -66,7 +66,7 @@ from pcm_lite.training.resume import (
     rng_state,
     set_rng_state,
 )
-from pcm_lite.utils import atomic_write_text, remove_stale_temps, seed_everything, set_threads
+from pcm_lite.utils import atomic_write_text, json_safe, remove_stale_temps, seed_everything, set_threads
 
 
 def training_threads(threads: int | None = None) -> int:
@@ -518,6 +518,7 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
                 print(f"early stop: no better validation brier-minFDE for {patience} epochs", flush=True)
             break
     best_rec = _best_record(history)
+    patience_over = bool(patience) and bool(val_batches) and epochs_since_best(history) >= patience
     skipped = dict(getattr(train_ds, "skipped", {}) or {})
     if val_ds is not train_ds:
         for k, v in (getattr(val_ds, "skipped", {}) or {}).items():
@@ -527,9 +528,8 @@ def _fit(cfg, train_folders, val_folders, out_dir: Path, resume, model_name, max
         "last": str(last_path), "history": history,
         "best_metrics": best_rec, "steps": gstep, "total_steps": total_steps, "epochs": n_epochs,
         "n_train": len(train_idx), "n_val": len(val_idx), "wall_s": time.perf_counter() - t_start,
-        "completed": gstep >= total_steps or (bool(patience) and epochs_since_best(history) >= patience),
-        "stopped_early": gstep < total_steps and bool(patience) and epochs_since_best(history) >= patience,
-        "skipped": skipped,
+        "completed": gstep >= total_steps or patience_over,
+        "stopped_early": gstep < total_steps and patience_over, "skipped": skipped,
     }
 
 
@@ -574,20 +574,9 @@ def _print_epoch(rec: dict) -> None:
     print(f"epoch {rec['epoch']}: {txt}  ({rec['train_samples_per_s']:.0f} samples/s)", flush=True)
 
 
-def _json_safe(obj):
-    """``obj`` with every non-finite float replaced by None, so that the file is valid JSON (no bare NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 def _write_logs(out_dir: Path, history: list[dict], step_log: list[dict]) -> None:
     """``history.json`` and ``train_log.csv``, each written atomically."""
-    atomic_write_text(out_dir / "history.json", json.dumps(_json_safe(history), indent=1, allow_nan=False))
+    atomic_write_text(out_dir / "history.json", json.dumps(json_safe(history), indent=1, allow_nan=False))
     if step_log:
         cols = list(dict.fromkeys(k for row in step_log for k in row))
         buf = io.StringIO()
